@@ -1,0 +1,1 @@
+"""swarm_rl.rigs: the hardware backend (tracking, laser output, rig env, emulator)."""
