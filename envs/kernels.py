@@ -1,0 +1,520 @@
+"""numba kernels of the physics engine: one action (``n_substeps`` Euler-Maruyama substeps) for
+many independent worlds, parallel over worlds (MODEL.md §2.3).
+
+Called only by :func:`swarm_rl.envs.physics.step`, which validates and packs the inputs.
+Exactness rules kept here: every force on a robot or rod is summed in ascending partner index, so
+an absent robot (skipped) gives bit-for-bit the result of the world without it; Verlet lists only
+prune pairs that are certainly out of range, so they never change a result.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from swarm_rl.envs.noise import seed_state, standard_normal
+
+# Layout of the packed float64 parameter vector (see physics._pack_params).
+P_DT, P_ZETA, P_ZPAR, P_ZPERP, P_ZROT = 0, 1, 2, 3, 4
+P_SIGMA, P_FMAX, P_EPS12, P_D, P_MUT, P_MUF = 5, 6, 7, 8, 9, 10
+P_VF, P_VT, P_OMEGA, P_RM, P_RR, P_RRS, P_SV, P_RTURN = 11, 12, 13, 14, 15, 16, 17, 18
+P_STOPD, P_STOPA, P_SKIN = 19, 20, 21
+N_PARAMS = 22
+
+_NBR_CAP = 48  # Verlet neighbours (j > i) per robot before falling back to all pairs
+_OBS_CAP = 64  # obstacle points near one robot before falling back to all obstacles
+_BRUTE_N = 64  # below this many robots, lists are built by an all-pairs scan
+
+
+@njit(cache=True, inline="always")
+def _kernel(r2, sigma2, eps12, fmax):
+    """Scalar g(r^2) of the truncated repulsive LJ kernel and whether the cap bound."""
+    s2 = sigma2 / r2
+    s6 = s2 * s2 * s2
+    g = eps12 * (s6 * s6 - s6) / r2
+    if g > fmax:
+        return fmax, 1
+    return g, 0
+
+
+@njit(cache=True)
+def _insertion_sort(a, lo, hi):
+    for k in range(lo + 1, hi):
+        v = a[k]
+        m = k - 1
+        while m >= lo and a[m] > v:
+            a[m + 1] = a[m]
+            m -= 1
+        a[m + 1] = v
+
+
+@njit(cache=True)
+def _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx):
+    """Verlet lists within sqrt(rc2): robot pairs (j > i, ascending) and robot-obstacle pairs.
+
+    Returns (robot_overflow, obstacle_overflow); on overflow the caller scans all pairs.
+    """
+    n = x.shape[0]
+    rc = math.sqrt(rc2)
+    over_r = False
+    count = 0
+    if n <= _BRUTE_N:
+        for i in range(n):
+            nbr_ptr[i] = count
+            if not pres[i]:
+                continue
+            for j in range(i + 1, n):
+                if pres[j]:
+                    dx = x[j] - x[i]
+                    dy = y[j] - y[i]
+                    if dx * dx + dy * dy < rc2:
+                        if count >= nbr_idx.shape[0]:
+                            over_r = True
+                            break
+                        nbr_idx[count] = j
+                        count += 1
+            if over_r:
+                break
+        nbr_ptr[n] = count
+    else:
+        # Hashed cell grid: sort robots by cell key, look up the 9 neighbouring cells.
+        keys = np.empty(n, dtype=np.int64)
+        for i in range(n):
+            cx = np.int64(math.floor(x[i] / rc))
+            cy = np.int64(math.floor(y[i] / rc))
+            keys[i] = (cx << np.int64(32)) + cy if pres[i] else np.iinfo(np.int64).max
+        order = np.argsort(keys)
+        skeys = keys[order]
+        for i in range(n):
+            nbr_ptr[i] = count
+            if not pres[i]:
+                continue
+            cx = np.int64(math.floor(x[i] / rc))
+            cy = np.int64(math.floor(y[i] / rc))
+            start = count
+            for ddx in range(-1, 2):
+                for ddy in range(-1, 2):
+                    key = ((cx + ddx) << np.int64(32)) + (cy + ddy)
+                    a = np.searchsorted(skeys, key)
+                    while a < n and skeys[a] == key:
+                        j = order[a]
+                        a += 1
+                        if j <= i:
+                            continue
+                        dx = x[j] - x[i]
+                        dy = y[j] - y[i]
+                        if dx * dx + dy * dy < rc2:
+                            if count >= nbr_idx.shape[0]:
+                                over_r = True
+                                break
+                            nbr_idx[count] = j
+                            count += 1
+                    if over_r:
+                        break
+                if over_r:
+                    break
+            if over_r:
+                break
+            _insertion_sort(nbr_idx, start, count)
+        nbr_ptr[n] = count
+    over_o = False
+    count = 0
+    k_obst = obst.shape[0]
+    for i in range(n):
+        obs_ptr[i] = count
+        if not pres[i] or over_o:
+            continue
+        for k in range(k_obst):
+            dx = obst[k, 0] - x[i]
+            dy = obst[k, 1] - y[i]
+            if dx * dx + dy * dy < rc2:
+                if count >= obs_idx.shape[0]:
+                    over_o = True
+                    break
+                obs_idx[count] = k
+                count += 1
+    obs_ptr[n] = count
+    return over_r, over_o
+
+
+@njit(cache=True)
+def _bead_range(t, h, half, d, m):
+    """Index range [lo, hi] of beads within `half` of axial coordinate t (padded by one)."""
+    c = 0.5 * (m - 1)
+    lo = int(math.ceil((t - half) / d + c)) - 1
+    hi = int(math.floor((t + half) / d + c)) + 1
+    if lo < 0:
+        lo = 0
+    if hi > m - 1:
+        hi = m - 1
+    return lo, hi
+
+
+@njit(cache=True)
+def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0):
+    """Exact fixed point of the authors' friction iteration (MODEL.md §2.3 step 8).
+
+    Solves zpar*u = A + sum_i clip(zeta*(u_i - u), -cap_i, cap_i) for the rod's axial velocity u.
+    The right side is monotone and piecewise linear, so a bracketed Newton iteration lands on the
+    root exactly once u is on the root's linear piece (usually 1-3 steps from the warm start).
+    """
+    u = u0
+    lo = -math.inf
+    hi = math.inf
+    scale = abs(a_force)
+    for m in range(n_touch):
+        scale += cap[m]
+    tol = 1e-13 * (scale + 1e-300)
+    for _ in range(200):
+        s = 0.0
+        n_stick = 0
+        for m in range(n_touch):
+            z = zeta * (u_rob[m] - u)
+            if z > cap[m]:
+                s += cap[m]
+            elif z < -cap[m]:
+                s -= cap[m]
+            else:
+                s += z
+                n_stick += 1
+        h = zpar * u - a_force - s
+        if abs(h) <= tol + 1e-13 * zpar * abs(u):
+            break
+        if h < 0.0:
+            lo = u
+        else:
+            hi = u
+        un = u - h / (zpar + zeta * n_stick)
+        if not (lo < un < hi):
+            un = 0.5 * (lo + hi)
+        if un == u:
+            break
+        u = un
+    return u
+
+
+@njit(cache=True)
+def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, check_every):
+    """Advance one world in place by one action. pos (N, 3), rod (R, 3). Returns capped count."""
+    n = pos.shape[0]
+    n_rod = rod.shape[0]
+    dt = prm[P_DT]
+    zeta = prm[P_ZETA]
+    sigma = prm[P_SIGMA]
+    sigma2 = sigma * sigma
+    fmax = prm[P_FMAX]
+    eps12 = prm[P_EPS12]
+    d = prm[P_D]
+    mu_t = prm[P_MUT]
+    mu_f = prm[P_MUF]
+    rm, rr, rrs, sv, rturn = prm[P_RM], prm[P_RR], prm[P_RRS], prm[P_SV], prm[P_RTURN]
+    s_par_fwd = math.sqrt(rm * rm + sv * sv)
+    s_par_turn = math.sqrt(rm * rm + sv * sv + rturn * rturn)
+    s_perp_turn = math.sqrt(rm * rm + rturn * rturn)
+    stop_d2 = prm[P_STOPD] * prm[P_STOPD]
+    stop_a = prm[P_STOPA]
+    use_stop = math.isfinite(stop_d2) or math.isfinite(stop_a)
+    skin = prm[P_SKIN]
+    rc2 = (sigma + skin) * (sigma + skin)
+    half_skin2 = 0.25 * skin * skin
+    c_beads = 0.5 * (n_beads - 1)
+    rod_len = d * (n_beads - 1)
+
+    x = pos[:, 0].copy()
+    y = pos[:, 1].copy()
+    th = pos[:, 2].copy()
+    x0 = x.copy()
+    y0 = y.copy()
+    th0 = th.copy()
+    active = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        active[i] = pres[i] and act[i] > 0
+    fx = np.zeros(n)
+    fy = np.zeros(n)
+    om = np.zeros(n)
+    fperp = np.zeros((n, max(n_rod, 1)))
+    frx = np.zeros(n_rod)
+    fry = np.zeros(n_rod)
+    trq = np.zeros(n_rod)
+    ce = np.empty(n_rod)
+    se = np.empty(n_rod)
+    u_rod_prev = np.zeros(n_rod)
+    touch_idx = np.empty(n, dtype=np.int64)
+    u_rob = np.empty(n)
+    caps = np.empty(n)
+    nbr_ptr = np.zeros(n + 1, dtype=np.int64)
+    nbr_idx = np.empty(_NBR_CAP * n, dtype=np.int64)
+    obs_ptr = np.zeros(n + 1, dtype=np.int64)
+    obs_idx = np.empty(_OBS_CAP * n, dtype=np.int64)
+    xb = x.copy()
+    yb = y.copy()
+    k_obst = obst.shape[0]
+    state = np.empty(4, dtype=np.uint64)
+    if noisy:
+        seed_state(key, state)
+    capped = 0
+    rebuild = True
+    brute_r = False
+    brute_o = False
+
+    for sub in range(n_sub):
+        if rebuild:
+            brute_r, brute_o = _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx)
+            for i in range(n):
+                xb[i] = x[i]
+                yb[i] = y[i]
+            rebuild = False
+        for r in range(n_rod):
+            ce[r] = math.cos(rod[r, 2])
+            se[r] = math.sin(rod[r, 2])
+            frx[r] = 0.0
+            fry[r] = 0.0
+            trq[r] = 0.0
+        # 1. thermal + speed noise (3 draws per robot, present or not, so streams stay aligned)
+        for i in range(n):
+            fx[i] = 0.0
+            fy[i] = 0.0
+            om[i] = 0.0
+            for r in range(n_rod):
+                fperp[i, r] = 0.0
+            if noisy:
+                n1 = standard_normal(state)
+                n2 = standard_normal(state)
+                n3 = standard_normal(state)
+                if not pres[i]:
+                    continue
+                a = act[i] if active[i] else 0
+                if a == 0:
+                    fx[i] = zeta * rm * n1
+                    fy[i] = zeta * rm * n2
+                    om[i] = rrs * n3
+                else:
+                    # rm*xi + sv*xi' along the heading == one draw per heading-frame axis
+                    sp = s_par_fwd if a == 1 else s_par_turn
+                    sq = rm if a == 1 else s_perp_turn
+                    c = math.cos(th[i])
+                    s = math.sin(th[i])
+                    fx[i] = zeta * (sp * n1 * c - sq * n2 * s)
+                    fy[i] = zeta * (sp * n1 * s + sq * n2 * c)
+                    om[i] = rr * n3
+        # 2. robot-obstacle
+        if k_obst > 0:
+            for i in range(n):
+                if not pres[i]:
+                    continue
+                if brute_o:
+                    lo_k, hi_k = 0, k_obst
+                else:
+                    lo_k, hi_k = obs_ptr[i], obs_ptr[i + 1]
+                for m in range(lo_k, hi_k):
+                    k = m if brute_o else obs_idx[m]
+                    sx = obst[k, 0] - x[i]
+                    sy = obst[k, 1] - y[i]
+                    r2 = sx * sx + sy * sy
+                    if r2 < sigma2:
+                        g, cp = _kernel(r2, sigma2, eps12, fmax)
+                        capped += cp
+                        fx[i] -= g * sx
+                        fy[i] -= g * sy
+        # 3. robot-robot, Newton's third law, ascending partner order
+        for i in range(n):
+            if not pres[i]:
+                continue
+            if brute_r:
+                lo_j, hi_j = i + 1, n
+            else:
+                lo_j, hi_j = nbr_ptr[i], nbr_ptr[i + 1]
+            for m in range(lo_j, hi_j):
+                j = m if brute_r else nbr_idx[m]
+                if not pres[j]:
+                    continue
+                sx = x[j] - x[i]
+                sy = y[j] - y[i]
+                r2 = sx * sx + sy * sy
+                if r2 < sigma2:
+                    g, cp = _kernel(r2, sigma2, eps12, fmax)
+                    capped += cp
+                    fx[i] -= g * sx
+                    fy[i] -= g * sy
+                    fx[j] += g * sx
+                    fy[j] += g * sy
+        # 4. robot-rod contact (smooth normal part + mu_t of the axial part removed)
+        for i in range(n):
+            if not pres[i]:
+                continue
+            for r in range(n_rod):
+                ex, ey = ce[r], se[r]
+                px = x[i] - rod[r, 0]
+                py = y[i] - rod[r, 1]
+                t = px * ex + py * ey
+                h = -px * ey + py * ex
+                if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
+                    continue
+                half = math.sqrt(sigma2 - h * h)
+                lo, hi = _bead_range(t, h, half, d, n_beads)
+                for j in range(lo, hi + 1):
+                    sj = (j - c_beads) * d
+                    sx = rod[r, 0] + sj * ex - x[i]
+                    sy = rod[r, 1] + sj * ey - y[i]
+                    r2 = sx * sx + sy * sy
+                    if r2 < sigma2:
+                        g, cp = _kernel(r2, sigma2, eps12, fmax)
+                        capped += cp
+                        f_x = g * sx
+                        f_y = g * sy
+                        fpar = f_x * ex + f_y * ey
+                        qx = f_x - fpar * ex
+                        qy = f_y - fpar * ey
+                        fperp[i, r] += math.sqrt(qx * qx + qy * qy)
+                        tx = f_x - mu_t * fpar * ex
+                        ty = f_y - mu_t * fpar * ey
+                        fx[i] -= tx
+                        fy[i] -= ty
+                        frx[r] += tx
+                        fry[r] += ty
+                        trq[r] += sj * (ex * ty - ey * tx)
+        # 5. self-propulsion and turning
+        for i in range(n):
+            if not active[i]:
+                continue
+            a = act[i]
+            c = math.cos(th[i])
+            s = math.sin(th[i])
+            v = prm[P_VF] if a == 1 else prm[P_VT]
+            fx[i] += zeta * v * c
+            fy[i] += zeta * v * s
+            if a == 2:
+                om[i] += prm[P_OMEGA]
+            elif a == 3:
+                om[i] -= prm[P_OMEGA]
+        # 6. rod-obstacle (full kernel force)
+        for r in range(n_rod):
+            ex, ey = ce[r], se[r]
+            for k in range(k_obst):
+                px = obst[k, 0] - rod[r, 0]
+                py = obst[k, 1] - rod[r, 1]
+                t = px * ex + py * ey
+                h = -px * ey + py * ex
+                if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
+                    continue
+                half = math.sqrt(sigma2 - h * h)
+                lo, hi = _bead_range(t, h, half, d, n_beads)
+                for j in range(lo, hi + 1):
+                    sj = (j - c_beads) * d
+                    sx = rod[r, 0] + sj * ex - obst[k, 0]
+                    sy = rod[r, 1] + sj * ey - obst[k, 1]
+                    r2 = sx * sx + sy * sy
+                    if r2 < sigma2:
+                        g, cp = _kernel(r2, sigma2, eps12, fmax)
+                        capped += cp
+                        frx[r] += g * sx
+                        fry[r] += g * sy
+                        trq[r] += sj * (ex * g * sy - ey * g * sx)
+        # 6b. rod-rod (bead-bead, full kernel force, both rods move)
+        for ra in range(n_rod):
+            for rb in range(ra + 1, n_rod):
+                dcx = rod[rb, 0] - rod[ra, 0]
+                dcy = rod[rb, 1] - rod[ra, 1]
+                if dcx * dcx + dcy * dcy >= (rod_len + sigma) * (rod_len + sigma):
+                    continue
+                for ja in range(n_beads):
+                    sa = (ja - c_beads) * d
+                    bax = rod[ra, 0] + sa * ce[ra]
+                    bay = rod[ra, 1] + sa * se[ra]
+                    px = bax - rod[rb, 0]
+                    py = bay - rod[rb, 1]
+                    t = px * ce[rb] + py * se[rb]
+                    h = -px * se[rb] + py * ce[rb]
+                    if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
+                        continue
+                    half = math.sqrt(sigma2 - h * h)
+                    lo, hi = _bead_range(t, h, half, d, n_beads)
+                    for jb in range(lo, hi + 1):
+                        sb = (jb - c_beads) * d
+                        sx = rod[rb, 0] + sb * ce[rb] - bax
+                        sy = rod[rb, 1] + sb * se[rb] - bay
+                        r2 = sx * sx + sy * sy
+                        if r2 < sigma2:
+                            g, cp = _kernel(r2, sigma2, eps12, fmax)
+                            capped += cp
+                            frx[ra] -= g * sx
+                            fry[ra] -= g * sy
+                            trq[ra] -= sa * (ce[ra] * g * sy - se[ra] * g * sx)
+                            frx[rb] += g * sx
+                            fry[rb] += g * sy
+                            trq[rb] += sb * (ce[rb] * g * sy - se[rb] * g * sx)
+        # 8. Coulomb friction along each rod: exact fixed point of the authors' iteration
+        if mu_f > 0.0:
+            for r in range(n_rod):
+                ex, ey = ce[r], se[r]
+                n_touch = 0
+                for i in range(n):
+                    if fperp[i, r] > 0.0:
+                        touch_idx[n_touch] = i
+                        u_rob[n_touch] = (fx[i] * ex + fy[i] * ey) / zeta
+                        caps[n_touch] = mu_f * fperp[i, r]
+                        n_touch += 1
+                if n_touch == 0:
+                    continue
+                a_force = frx[r] * ex + fry[r] * ey
+                u = _solve_friction(n_touch, u_rob, caps, a_force, zeta, prm[P_ZPAR], u_rod_prev[r])
+                u_rod_prev[r] = u
+                total = 0.0
+                for m in range(n_touch):
+                    z = zeta * (u_rob[m] - u)
+                    phi = min(max(z, -caps[m]), caps[m])
+                    i = touch_idx[m]
+                    fx[i] -= phi * ex
+                    fy[i] -= phi * ey
+                    total += phi
+                frx[r] += total * ex
+                fry[r] += total * ey
+        # 9. move robots
+        need_rebuild = False
+        for i in range(n):
+            if not pres[i]:
+                continue
+            x[i] += fx[i] / zeta * dt
+            y[i] += fy[i] / zeta * dt
+            th[i] += om[i] * dt
+            ddx = x[i] - xb[i]
+            ddy = y[i] - yb[i]
+            if ddx * ddx + ddy * ddy > half_skin2:
+                need_rebuild = True
+        rebuild = need_rebuild
+        # 10. move rods (anisotropic drag; beads are implicit, rebuilt from (R, phi))
+        for r in range(n_rod):
+            ex, ey = ce[r], se[r]
+            fpar = frx[r] * ex + fry[r] * ey
+            fpx = fpar * ex
+            fpy = fpar * ey
+            rod[r, 0] += dt * (fpx / prm[P_ZPAR] + (frx[r] - fpx) / prm[P_ZPERP])
+            rod[r, 1] += dt * (fpy / prm[P_ZPAR] + (fry[r] - fpy) / prm[P_ZPERP])
+            rod[r, 2] += dt * trq[r] / prm[P_ZROT]
+        # the rig's stop rule, at its tracking rate
+        if use_stop and (sub + 1) % check_every == 0:
+            for i in range(n):
+                if active[i]:
+                    if act[i] == 1:
+                        ddx = x[i] - x0[i]
+                        ddy = y[i] - y0[i]
+                        if ddx * ddx + ddy * ddy >= stop_d2:
+                            active[i] = False
+                    elif abs(th[i] - th0[i]) >= stop_a:
+                        active[i] = False
+    for i in range(n):
+        pos[i, 0] = x[i]
+        pos[i, 1] = y[i]
+        pos[i, 2] = th[i]
+    return capped
+
+
+@njit(cache=True, parallel=True)
+def simulate(robots, rods, actions, present, obstacles, keys, noisy, prm, n_sub, n_beads,
+             check_every, capped):
+    """Advance W worlds in place: robots (W, N, 3), rods (W, R, 3), obstacles (W, K, 2)."""
+    for w in prange(robots.shape[0]):
+        capped[w] = _simulate_world(robots[w], rods[w], actions[w], present[w], obstacles[w],
+                                    keys[w], noisy, prm, n_sub, n_beads, check_every)

@@ -1,0 +1,326 @@
+"""The physics engine: laser-driven microrobots, rigid bead rods and fixed obstacles (MODEL.md §2).
+
+Pure numpy arrays in, numpy arrays out; the substep loop runs in numba kernels
+(``swarm_rl.envs.kernels``) parallel over independent worlds. Everything above it (the TorchRL
+env, counterfactual credit, the rig emulator) calls :func:`step`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from swarm_rl.envs import kernels
+from swarm_rl.envs.noise import draw_keys
+
+__all__ = ["PhysicsParams", "StepInfo", "step", "N_ACTIONS"]
+
+N_ACTIONS = 4
+"""0 stationary, 1 forward, 2 turn left (CCW, +theta), 3 turn right (CW, -theta)."""
+
+
+@dataclass(frozen=True)
+class PhysicsParams:
+    """Parameters of the overdamped robot/rod model. Frozen; derive variants with ``replace``.
+
+    Time is in "s": in the reference preset one action is ``n_substeps * dt_s`` = 0.9 time units,
+    which stands for a 10 s lab action (MODEL.md §0); in the experiment preset it is 10 s.
+    """
+
+    dt_s: float = 0.001
+    """Euler-Maruyama substep, s."""
+    n_substeps: int = 900
+    """Substeps per action (one call of :func:`step`)."""
+    v_forward_um_s: float = 7.3
+    """Propulsion speed of action 1 (forward), um/s (``vel_act``)."""
+    v_turn_um_s: float = 2.3
+    """Propulsion speed during actions 2/3 (turns), um/s (``vel_tor``)."""
+    omega_turn_rad_s: float = 122.0 / 350.0
+    """Turning rate of actions 2 (+) and 3 (-), rad/s (``torque * Dr``)."""
+    speed_noise_um_s: float = 7.3 * 0.5
+    """Std of the white per-substep speed noise of active robots, um/s (``vel_act*vel_noise_fact``;
+    the authors apply it to turns too)."""
+    d_t_um2_s: float = 0.014
+    """Translational diffusion coefficient, um^2/s."""
+    d_r_rad2_s: float = 1.0 / 350.0
+    """Rotational diffusion coefficient while the laser drives the robot, rad^2/s."""
+    d_r_stationary_rad2_s: float = 1.0 / 350.0
+    """Rotational diffusion while stationary (action 0, or after the stop rule), rad^2/s.
+    The lab's weak stationary spot reduces it; the reference model has no such reduction."""
+    d_t_turn_um2_s: float = 0.0
+    """Extra translational diffusion while turning, um^2/s (the lab's stochastic turn
+    displacement; 0 in the reference model)."""
+    eta: float = 5.027
+    """Viscosity-like drag constant of the authors' engine (``etaLiq``)."""
+    sigma_c_um: float = 6.8
+    """Interaction cutoff and LJ length of the repulsive kernel, um (``ss``)."""
+    force_cap_frac: float = 0.05
+    """Force cap on the kernel scalar g: ``f_max = force_cap_frac * zeta_c / dt_s``."""
+    n_beads: int = 60
+    """Beads per rod (``n_rod``)."""
+    rod_length_um: float = 96.0
+    """First-to-last bead distance, um (``l_rod``)."""
+    mu_k: float = 1.8
+    """The authors' contact parameter: <= 1 removes that fraction of the axial bead force; > 1
+    removes all of it and adds Coulomb friction with coefficient ``mu_k - 1`` (MODEL.md §2.3)."""
+    fr_rod: float = 4.0
+    """Multiplier on the slender-body rod drags (4 for rotation, 3 for transport)."""
+    stop_distance_um: float = math.inf
+    """Forward actions switch to stationary once the robot is this far from its start, um
+    (the rig's stop rule; inf = never)."""
+    stop_angle_rad: float = math.inf
+    """Turn actions switch to stationary once the heading changed this much, rad (inf = never)."""
+    stop_check_every: int = 1
+    """The stop rule is checked every this many substeps (the rig's tracking period)."""
+    skin_um: float = 2.0
+    """Verlet-list skin, um: a numerical choice that does not change results."""
+    name: str = field(default="custom", compare=False)
+    """Preset name, for logs."""
+
+    def __post_init__(self) -> None:
+        positive = ("dt_s", "eta", "sigma_c_um", "force_cap_frac", "rod_length_um", "fr_rod",
+                    "skin_um", "stop_distance_um", "stop_angle_rad")
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and value > 0 and not math.isnan(value)):
+                raise ValueError(f"PhysicsParams.{name} must be a positive number, got {value!r}")
+        nonneg = ("v_forward_um_s", "v_turn_um_s", "omega_turn_rad_s", "speed_noise_um_s",
+                  "d_t_um2_s", "d_r_rad2_s", "d_r_stationary_rad2_s", "d_t_turn_um2_s", "mu_k")
+        for name in nonneg:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"PhysicsParams.{name} must be a finite number >= 0, got {value!r}")
+        for name, low in (("n_substeps", 1), ("n_beads", 2), ("stop_check_every", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
+                raise ValueError(f"PhysicsParams.{name} must be an integer >= {low}, got {value!r}")
+
+    # ------------------------------------------------------------------ presets
+    @classmethod
+    def reference(cls, **overrides) -> "PhysicsParams":
+        """The authors' engine exactly (MODEL.md §2, §8): 900 x 1 ms substeps per action."""
+        return cls._preset("reference", {}, overrides)
+
+    @classmethod
+    def experiment(cls, **overrides) -> "PhysicsParams":
+        """Matched to the lab statistics the paper reports (Fig. 3, Methods); see the module
+        docs of :mod:`swarm_rl.envs.physics` and ``tests/envs/test_physics_experiment.py``.
+
+        10 s actions (500 x 20 ms); the laser switches to stationary once a robot has moved 6 um
+        (forward) or turned pi/5 (turns), checked at the rig's ~3.3 Hz tracking rate.
+        How each number was matched (single free robot):
+
+        - forward: 1.0 um/s reaches 6 um after ~6 s, i.e. the paper's "one tenth of the diameter
+          per second" averaged over the 10 s action; mean displacement ~6.1 um.
+        - turns: pi/5 at 0.16 rad/s takes ~4 s; the remaining ~6 s stationary with
+          ``d_r_stationary`` = 0.0013 rad^2/s spread the final angle to FWHM ~17 deg.
+          0.6 um/s along the heading plus 0.35 um^2/s of extra diffusion while turning give the
+          ~3 um, direction-variable, on average forward turn displacement.
+        - forward orientation FWHM ~30 deg: ``d_r`` = 0.0033 rad^2/s while driven (~6 s) plus the
+          stationary rest. A pure stationary action then spreads by FWHM ~22 deg (the paper's
+          ~30 deg for it cannot be met together with its 17 deg for turns by one stationary
+          diffusion coefficient; the turn figure was kept).
+        - D = 0.03 um^2/s.
+        """
+        values = dict(
+            dt_s=0.02, n_substeps=500, v_forward_um_s=1.0, v_turn_um_s=0.6,
+            omega_turn_rad_s=0.16, speed_noise_um_s=0.1, d_t_um2_s=0.03, d_r_rad2_s=0.0033,
+            d_r_stationary_rad2_s=0.0013, d_t_turn_um2_s=0.35, stop_distance_um=6.0,
+            stop_angle_rad=math.pi / 5, stop_check_every=15,
+        )
+        return cls._preset("experiment", values, overrides)
+
+    @classmethod
+    def _preset(cls, name: str, values: dict, overrides: dict) -> "PhysicsParams":
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - valid)
+        if unknown:
+            raise ValueError(f"unknown PhysicsParams field(s) {unknown}; valid fields: {sorted(valid)}")
+        merged = {**values, **overrides}
+        merged.setdefault("name", name)
+        return cls(**merged)
+
+    def replace(self, **overrides) -> "PhysicsParams":
+        """A copy with some fields changed (unknown names are an error)."""
+        return self._preset(self.name, dataclasses.asdict(self), overrides)
+
+    # ------------------------------------------------------------------ derived constants
+    @property
+    def action_duration_s(self) -> float:
+        return self.dt_s * self.n_substeps
+
+    @property
+    def zeta_c(self) -> float:
+        """Robot translational drag, eta * 6 pi * sigma_c / 2 (also the kernel strength eps)."""
+        return self.eta * 6.0 * math.pi * self.sigma_c_um / 2.0
+
+    @property
+    def _log_aspect(self) -> float:
+        return math.log(self.rod_length_um / self.sigma_c_um)
+
+    @property
+    def zeta_par(self) -> float:
+        """Rod drag along its axis, fr_rod * eta * 2 pi L / ln p."""
+        return self.fr_rod * self.eta * 2.0 * math.pi * self.rod_length_um / self._log_aspect
+
+    @property
+    def zeta_perp(self) -> float:
+        """Rod drag across its axis, fr_rod * eta * 4 pi L / (ln p + 1)."""
+        return self.fr_rod * self.eta * 4.0 * math.pi * self.rod_length_um / (self._log_aspect + 1.0)
+
+    @property
+    def zeta_rot(self) -> float:
+        """Rod rotational drag, fr_rod * eta * pi L^3 / (3 ln p)."""
+        return self.fr_rod * self.eta * math.pi * self.rod_length_um**3 / (3.0 * self._log_aspect)
+
+    @property
+    def bead_spacing_um(self) -> float:
+        return self.rod_length_um / (self.n_beads - 1)
+
+    @property
+    def force_cap(self) -> float:
+        return self.force_cap_frac * self.zeta_c / self.dt_s
+
+    @property
+    def tangential_removal(self) -> float:
+        """Fraction of the axial bead force removed from robot-rod contacts (mu_K clipped to 1)."""
+        return min(self.mu_k, 1.0)
+
+    @property
+    def friction_mu(self) -> float:
+        """Coulomb friction coefficient along the rod (mu_k - 1 when mu_k > 1, else 0)."""
+        return max(self.mu_k - 1.0, 0.0)
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What a step reports besides the new state."""
+
+    noise_keys: np.ndarray | None
+    """(W,) uint64 noise key per world (pass as ``noise_keys`` to replay); None if noiseless."""
+    capped_contacts: np.ndarray
+    """(W,) int64 number of (contact, substep) pairs where the force cap bound. The authors'
+    engine printed a line for each; a nonzero count means overlapping bodies."""
+
+
+def _pack_params(p: PhysicsParams) -> np.ndarray:
+    prm = np.zeros(kernels.N_PARAMS)
+    prm[kernels.P_DT] = p.dt_s
+    prm[kernels.P_ZETA] = p.zeta_c
+    prm[kernels.P_ZPAR] = p.zeta_par
+    prm[kernels.P_ZPERP] = p.zeta_perp
+    prm[kernels.P_ZROT] = p.zeta_rot
+    prm[kernels.P_SIGMA] = p.sigma_c_um
+    prm[kernels.P_FMAX] = p.force_cap
+    prm[kernels.P_EPS12] = 12.0 * p.zeta_c  # eps = zeta_c in the authors' engine
+    prm[kernels.P_D] = p.bead_spacing_um
+    prm[kernels.P_MUT] = p.tangential_removal
+    prm[kernels.P_MUF] = p.friction_mu
+    prm[kernels.P_VF] = p.v_forward_um_s
+    prm[kernels.P_VT] = p.v_turn_um_s
+    prm[kernels.P_OMEGA] = p.omega_turn_rad_s
+    # noise amplitudes per substep, as velocities: sqrt(2 D / dt)
+    prm[kernels.P_RM] = math.sqrt(2.0 * p.d_t_um2_s / p.dt_s)
+    prm[kernels.P_RR] = math.sqrt(2.0 * p.d_r_rad2_s / p.dt_s)
+    prm[kernels.P_RRS] = math.sqrt(2.0 * p.d_r_stationary_rad2_s / p.dt_s)
+    prm[kernels.P_SV] = p.speed_noise_um_s
+    prm[kernels.P_RTURN] = math.sqrt(2.0 * p.d_t_turn_um2_s / p.dt_s)
+    prm[kernels.P_STOPD] = p.stop_distance_um
+    prm[kernels.P_STOPA] = p.stop_angle_rad
+    prm[kernels.P_SKIN] = p.skin_um
+    return prm
+
+
+def _as_state(name: str, value, ndim: int, last: int) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real numeric array, got dtype {arr.dtype}")
+    if arr.ndim != ndim or arr.shape[-1] != last:
+        want = "(W, N, 3)" if name == "robots" else "(W, R, 3)" if name == "rods" else f"(..., {last})"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+    out = np.array(arr, dtype=np.float64, order="C", copy=True)
+    if not np.isfinite(out).all():
+        bad = np.argwhere(~np.isfinite(out))[0]
+        raise ValueError(f"{name} contains NaN or inf (first at index {tuple(int(b) for b in bad)})")
+    return out
+
+
+def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator | None = None,
+         present=None, obstacles=None, *, noise_keys=None, return_info: bool = False):
+    """Advance W independent worlds by one action (``params.n_substeps`` substeps).
+
+    Args:
+        robots: (W, N, 3) x_um, y_um, theta_rad.
+        rods: (W, R, 3) centre X_um, Y_um and axis angle phi_rad (R may be 0).
+        actions: (W, N) integers in {0 stay, 1 forward, 2 left/CCW, 3 right/CW}.
+        params: the model.
+        rng: ``numpy.random.Generator`` for a noisy step (reproducible from its seed); None for
+            noiseless. Consumes exactly one 64-bit key per world.
+        present: (W, N) bool; an absent robot exerts and feels nothing and does not move, which
+            equals simulating the world without it. Default all present.
+        obstacles: (K, 2) shared or (W, K, 2) per world, fixed points in um.
+        noise_keys: (W,) uint64 keys of an earlier step (``StepInfo.noise_keys``) to replay its
+            noise exactly; overrides ``rng``.
+        return_info: also return a :class:`StepInfo`.
+
+    Returns:
+        New arrays ``(robots, rods)`` (float64), or ``(robots, rods, info)``. Inputs are never
+        modified.
+    """
+    if not isinstance(params, PhysicsParams):
+        raise TypeError(f"params must be a PhysicsParams, got {type(params).__name__}")
+    robots = _as_state("robots", robots, 3, 3)
+    rods = _as_state("rods", rods, 3, 3)
+    w, n = robots.shape[:2]
+    if rods.shape[0] != w:
+        raise ValueError(f"rods has {rods.shape[0]} worlds but robots has {w}")
+    acts = np.asarray(actions)
+    if not (np.issubdtype(acts.dtype, np.integer) or acts.dtype == np.bool_):
+        raise TypeError(f"actions must be integers in 0..3, got dtype {acts.dtype}")
+    if acts.shape != (w, n):
+        raise ValueError(f"actions must have shape (W, N) = {(w, n)}, got {acts.shape}")
+    acts = np.ascontiguousarray(acts, dtype=np.int64)
+    if acts.size and (acts.min() < 0 or acts.max() >= N_ACTIONS):
+        bad = np.argwhere((acts < 0) | (acts >= N_ACTIONS))[0]
+        raise ValueError(f"action ids must be in 0..3, got {int(acts[tuple(bad)])} at {tuple(int(b) for b in bad)}")
+    if present is None:
+        pres = np.ones((w, n), dtype=np.bool_)
+    else:
+        pres = np.asarray(present)
+        if pres.dtype != np.bool_:
+            raise TypeError(f"present must be a bool array, got dtype {pres.dtype}")
+        if pres.shape != (w, n):
+            raise ValueError(f"present must have shape (W, N) = {(w, n)}, got {pres.shape}")
+        pres = np.ascontiguousarray(pres)
+    if obstacles is None:
+        obst = np.zeros((w, 0, 2))
+    else:
+        obst = np.asarray(obstacles, dtype=np.float64)
+        if obst.ndim == 2 and obst.shape[-1] == 2:
+            obst = np.broadcast_to(obst, (w,) + obst.shape)
+        elif not (obst.ndim == 3 and obst.shape[-1] == 2 and obst.shape[0] == w):
+            raise ValueError(f"obstacles must have shape (K, 2) or (W, K, 2) with W = {w}, got {obst.shape}")
+        obst = np.ascontiguousarray(obst)
+        if not np.isfinite(obst).all():
+            raise ValueError("obstacles contain NaN or inf")
+    if noise_keys is not None:
+        keys = np.asarray(noise_keys)
+        if keys.shape != (w,) or not np.issubdtype(keys.dtype, np.integer):
+            raise ValueError(f"noise_keys must be (W,) = ({w},) integers, got {keys.shape} {keys.dtype}")
+        keys = np.ascontiguousarray(keys.astype(np.uint64, copy=False))
+        noisy = True
+    elif rng is not None:
+        keys = draw_keys(rng, w)
+        noisy = True
+    else:
+        keys = np.zeros(w, dtype=np.uint64)
+        noisy = False
+    capped = np.zeros(w, dtype=np.int64)
+    kernels.simulate(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params),
+                     params.n_substeps, params.n_beads, params.stop_check_every, capped)
+    if return_info:
+        return robots, rods, StepInfo(noise_keys=keys if noisy else None, capped_contacts=capped)
+    return robots, rods
