@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from swarm_rl.envs.noise import seed_state, standard_normal
+from swarm_rl.envs.noise import fill_normals, seed_state
 
 # Layout of the packed float64 parameter vector (see physics._pack_params).
 P_DT, P_ZETA, P_ZPAR, P_ZPERP, P_ZROT = 0, 1, 2, 3, 4
@@ -31,12 +31,33 @@ _BRUTE_N = 64  # below this many robots, lists are built by an all-pairs scan
 @njit(cache=True, inline="always")
 def _kernel(r2, sigma2, eps12, fmax):
     """Scalar g(r^2) of the truncated repulsive LJ kernel and whether the cap bound."""
-    s2 = sigma2 / r2
+    inv = 1.0 / r2
+    s2 = sigma2 * inv
     s6 = s2 * s2 * s2
-    g = eps12 * (s6 * s6 - s6) / r2
+    g = eps12 * (s6 * s6 - s6) * inv
     if g > fmax:
         return fmax, 1
     return g, 0
+
+
+@njit(cache=True, inline="always")
+def _rotate(cth, sth, i, dth):
+    """Turn the cached heading vector of robot i by dth (avoids two trig calls per substep).
+
+    For |dth| < 0.01 the Taylor terms below are exact to double precision; larger turns (rare,
+    and only with noise) use the trig functions.
+    """
+    if abs(dth) < 0.01:
+        d2 = dth * dth
+        cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0 - d2 / 720.0))
+        sd = dth * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0 - d2 / 5040.0)))
+    else:
+        cd = math.cos(dth)
+        sd = math.sin(dth)
+    c = cth[i]
+    s = sth[i]
+    cth[i] = c * cd - s * sd
+    sth[i] = s * cd + c * sd
 
 
 @njit(cache=True)
@@ -139,8 +160,8 @@ def _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx):
     return over_r, over_o
 
 
-@njit(cache=True)
-def _bead_range(t, h, half, d, m):
+@njit(cache=True, inline="always")
+def _bead_range(t, half, d, m):
     """Index range [lo, hi] of beads within `half` of axial coordinate t (padded by one)."""
     c = 0.5 * (m - 1)
     lo = int(math.ceil((t - half) / d + c)) - 1
@@ -228,6 +249,8 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
     x0 = x.copy()
     y0 = y.copy()
     th0 = th.copy()
+    cth = np.cos(th)
+    sth = np.sin(th)
     active = np.empty(n, dtype=np.bool_)
     for i in range(n):
         active[i] = pres[i] and act[i] > 0
@@ -252,6 +275,7 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
     yb = y.copy()
     k_obst = obst.shape[0]
     state = np.empty(4, dtype=np.uint64)
+    nz = np.empty(3 * n)
     if noisy:
         seed_state(key, state)
     capped = 0
@@ -272,7 +296,10 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
             frx[r] = 0.0
             fry[r] = 0.0
             trq[r] = 0.0
-        # 1. thermal + speed noise (3 draws per robot, present or not, so streams stay aligned)
+        # 1. thermal + speed noise (3 draws per robot, present or not, so streams stay aligned),
+        #    then self-propulsion and turning (MODEL.md §2.3 steps 1 and 5; sums commute)
+        if noisy:
+            fill_normals(state, nz, 3 * n)
         for i in range(n):
             fx[i] = 0.0
             fy[i] = 0.0
@@ -280,25 +307,33 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
             for r in range(n_rod):
                 fperp[i, r] = 0.0
             if noisy:
-                n1 = standard_normal(state)
-                n2 = standard_normal(state)
-                n3 = standard_normal(state)
-                if not pres[i]:
-                    continue
-                a = act[i] if active[i] else 0
-                if a == 0:
+                n1 = nz[3 * i]
+                n2 = nz[3 * i + 1]
+                n3 = nz[3 * i + 2]
+            if not active[i]:
+                if noisy and pres[i]:
                     fx[i] = zeta * rm * n1
                     fy[i] = zeta * rm * n2
                     om[i] = rrs * n3
-                else:
-                    # rm*xi + sv*xi' along the heading == one draw per heading-frame axis
-                    sp = s_par_fwd if a == 1 else s_par_turn
-                    sq = rm if a == 1 else s_perp_turn
-                    c = math.cos(th[i])
-                    s = math.sin(th[i])
-                    fx[i] = zeta * (sp * n1 * c - sq * n2 * s)
-                    fy[i] = zeta * (sp * n1 * s + sq * n2 * c)
-                    om[i] = rr * n3
+                continue
+            a = act[i]
+            c = cth[i]
+            s = sth[i]
+            v = prm[P_VF] if a == 1 else prm[P_VT]
+            if noisy:
+                # rm*xi + sv*xi' along the heading == one draw per heading-frame axis
+                sp = s_par_fwd if a == 1 else s_par_turn
+                sq = rm if a == 1 else s_perp_turn
+                fx[i] = zeta * ((v + sp * n1) * c - sq * n2 * s)
+                fy[i] = zeta * ((v + sp * n1) * s + sq * n2 * c)
+                om[i] = rr * n3
+            else:
+                fx[i] = zeta * v * c
+                fy[i] = zeta * v * s
+            if a == 2:
+                om[i] += prm[P_OMEGA]
+            elif a == 3:
+                om[i] -= prm[P_OMEGA]
         # 2. robot-obstacle
         if k_obst > 0:
             for i in range(n):
@@ -340,7 +375,8 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                     fy[i] -= g * sy
                     fx[j] += g * sx
                     fy[j] += g * sy
-        # 4. robot-rod contact (smooth normal part + mu_t of the axial part removed)
+        # 4. robot-rod contact (smooth normal part + mu_t of the axial part removed). Worked in
+        #    the rod frame: a robot at axial t and normal offset h sees bead j at (s_j - t, -h).
         for i in range(n):
             if not pres[i]:
                 continue
@@ -352,43 +388,34 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                 h = -px * ey + py * ex
                 if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
                     continue
-                half = math.sqrt(sigma2 - h * h)
-                lo, hi = _bead_range(t, h, half, d, n_beads)
+                h2 = h * h
+                lo, hi = _bead_range(t, math.sqrt(sigma2 - h2), d, n_beads)
+                f_par = 0.0  # axial force on the rod from this robot (before mu_t), rod frame
+                f_nrm = 0.0  # normal force on the rod from this robot
+                torque = 0.0
+                g_sum = 0.0
                 for j in range(lo, hi + 1):
                     sj = (j - c_beads) * d
-                    sx = rod[r, 0] + sj * ex - x[i]
-                    sy = rod[r, 1] + sj * ey - y[i]
-                    r2 = sx * sx + sy * sy
+                    a_j = sj - t
+                    r2 = a_j * a_j + h2
                     if r2 < sigma2:
                         g, cp = _kernel(r2, sigma2, eps12, fmax)
                         capped += cp
-                        f_x = g * sx
-                        f_y = g * sy
-                        fpar = f_x * ex + f_y * ey
-                        qx = f_x - fpar * ex
-                        qy = f_y - fpar * ey
-                        fperp[i, r] += math.sqrt(qx * qx + qy * qy)
-                        tx = f_x - mu_t * fpar * ex
-                        ty = f_y - mu_t * fpar * ey
-                        fx[i] -= tx
-                        fy[i] -= ty
-                        frx[r] += tx
-                        fry[r] += ty
-                        trq[r] += sj * (ex * ty - ey * tx)
-        # 5. self-propulsion and turning
-        for i in range(n):
-            if not active[i]:
-                continue
-            a = act[i]
-            c = math.cos(th[i])
-            s = math.sin(th[i])
-            v = prm[P_VF] if a == 1 else prm[P_VT]
-            fx[i] += zeta * v * c
-            fy[i] += zeta * v * s
-            if a == 2:
-                om[i] += prm[P_OMEGA]
-            elif a == 3:
-                om[i] -= prm[P_OMEGA]
+                        f_par += g * a_j
+                        f_nrm -= g * h
+                        torque -= sj * g * h
+                        g_sum += g
+                if g_sum == 0.0:
+                    continue
+                fperp[i, r] += g_sum * abs(h)
+                f_par *= 1.0 - mu_t
+                tx = f_par * ex - f_nrm * ey
+                ty = f_par * ey + f_nrm * ex
+                fx[i] -= tx
+                fy[i] -= ty
+                frx[r] += tx
+                fry[r] += ty
+                trq[r] += torque
         # 6. rod-obstacle (full kernel force)
         for r in range(n_rod):
             ex, ey = ce[r], se[r]
@@ -400,7 +427,7 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                 if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
                     continue
                 half = math.sqrt(sigma2 - h * h)
-                lo, hi = _bead_range(t, h, half, d, n_beads)
+                lo, hi = _bead_range(t, half, d, n_beads)
                 for j in range(lo, hi + 1):
                     sj = (j - c_beads) * d
                     sx = rod[r, 0] + sj * ex - obst[k, 0]
@@ -430,7 +457,7 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                     if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
                         continue
                     half = math.sqrt(sigma2 - h * h)
-                    lo, hi = _bead_range(t, h, half, d, n_beads)
+                    lo, hi = _bead_range(t, half, d, n_beads)
                     for jb in range(lo, hi + 1):
                         sb = (jb - c_beads) * d
                         sx = rod[rb, 0] + sb * ce[rb] - bax
@@ -478,7 +505,10 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                 continue
             x[i] += fx[i] / zeta * dt
             y[i] += fy[i] / zeta * dt
-            th[i] += om[i] * dt
+            dth = om[i] * dt
+            if dth != 0.0:
+                th[i] += dth
+                _rotate(cth, sth, i, dth)
             ddx = x[i] - xb[i]
             ddy = y[i] - yb[i]
             if ddx * ddx + ddy * ddy > half_skin2:
@@ -516,5 +546,14 @@ def simulate(robots, rods, actions, present, obstacles, keys, noisy, prm, n_sub,
              check_every, capped):
     """Advance W worlds in place: robots (W, N, 3), rods (W, R, 3), obstacles (W, K, 2)."""
     for w in prange(robots.shape[0]):
+        capped[w] = _simulate_world(robots[w], rods[w], actions[w], present[w], obstacles[w],
+                                    keys[w], noisy, prm, n_sub, n_beads, check_every)
+
+
+@njit(cache=True)
+def simulate_serial(robots, rods, actions, present, obstacles, keys, noisy, prm, n_sub, n_beads,
+                    check_every, capped):
+    """:func:`simulate` on the calling thread (no thread-pool dispatch: for one or few worlds)."""
+    for w in range(robots.shape[0]):
         capped[w] = _simulate_world(robots[w], rods[w], actions[w], present[w], obstacles[w],
                                     keys[w], noisy, prm, n_sub, n_beads, check_every)

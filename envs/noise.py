@@ -125,3 +125,60 @@ def normals(key, n):
     for i in range(n):
         out[i] = standard_normal(state)
     return out
+
+
+@njit(cache=True)
+def fill_normals(state, out, count):
+    """Write ``count`` N(0, 1) draws into ``out[:count]``: the same stream as ``count`` calls of
+    :func:`standard_normal`, with the generator state held in registers on the fast path."""
+    s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
+    for k in range(count):
+        # xoshiro256** step, inlined
+        r = _rotl(s1 * np.uint64(5), 7) * np.uint64(9)
+        t = s1 << np.uint64(17)
+        s2 ^= s0
+        s3 ^= s1
+        s1 ^= s2
+        s0 ^= s3
+        s2 ^= t
+        s3 = _rotl(s3, 45)
+        idx = np.intp(r & np.uint64(0xFF))
+        r = r >> np.uint64(8)
+        rabs = (r >> np.uint64(1)) & _MASK52
+        x = float(rabs) * _WI[idx]
+        if r & np.uint64(1):
+            x = -x
+        if rabs < _KI[idx]:
+            out[k] = x
+            continue
+        # slow path (~1%): finish this draw exactly as standard_normal would
+        state[0], state[1], state[2], state[3] = s0, s1, s2, s3
+        out[k] = _finish_normal(state, idx, rabs, x)
+        s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
+    state[0], state[1], state[2], state[3] = s0, s1, s2, s3
+
+
+@njit(cache=True)
+def _finish_normal(state, idx, rabs, x):
+    """The rejection branch of the ziggurat for a first word that missed the fast path."""
+    while True:
+        if idx == 0:
+            while True:
+                xx = -_ZIG_INV_R * math.log1p(-next_double(state))
+                yy = -math.log1p(-next_double(state))
+                if yy + yy > xx * xx:
+                    if (rabs >> np.uint64(8)) & np.uint64(1):
+                        return -(_ZIG_R + xx)
+                    return _ZIG_R + xx
+        elif (_FI[idx - 1] - _FI[idx]) * next_double(state) + _FI[idx] < math.exp(-0.5 * x * x):
+            return x
+        # rejected: draw a fresh first word, as standard_normal's loop does
+        r = next_u64(state)
+        idx = np.intp(r & np.uint64(0xFF))
+        r = r >> np.uint64(8)
+        rabs = (r >> np.uint64(1)) & _MASK52
+        x = float(rabs) * _WI[idx]
+        if r & np.uint64(1):
+            x = -x
+        if rabs < _KI[idx]:
+            return x

@@ -319,8 +319,9 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
         keys = np.zeros(w, dtype=np.uint64)
         noisy = False
     capped = np.zeros(w, dtype=np.int64)
-    kernels.simulate(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params),
-                     params.n_substeps, params.n_beads, params.stop_check_every, capped)
+    run = kernels.simulate_serial if w == 1 else kernels.simulate
+    run(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params), params.n_substeps,
+        params.n_beads, params.stop_check_every, capped)
     if return_info:
         return robots, rods, StepInfo(noise_keys=keys if noisy else None, capped_contacts=capped)
     return robots, rods

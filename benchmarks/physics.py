@@ -1,0 +1,89 @@
+"""Physics engine speed: world-steps per second (one world-step = one action = all substeps).
+
+    python benchmarks/physics.py [--n 30 100 200 1000] [--w 1 32] [--steps 10]
+
+Robots either spread on the start grid (MODEL.md §5) or packed around the rod facing it (the
+expensive case: many contacts, friction active); noise on, uniformly random actions, as the
+authors' engine was measured. The Fortran figures (ms per world-step, one core, same machines)
+are printed alongside.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import resource
+import time
+
+import numpy as np
+
+from swarm_rl.envs.physics import PhysicsParams, step
+
+FORTRAN_MS = {30: (5.3, 8.4), 100: (20.8, 32.9), 200: (48.0, 75.0), 1000: (460.0, 623.0)}
+
+
+def start_grid(n: int, rng: np.random.Generator) -> np.ndarray:
+    """MODEL.md §5 'standard' start: n distinct grid sites, 10 um corridor around the rod."""
+    sn = int(math.sqrt(n)) + 1
+    xs = [(i + 0.5) * 10.0 for i in range(-sn // 2 - 2, sn // 2 + 1)]
+    ys = [j * 10.0 for j in range(-sn // 2 - 1, sn // 2 + 1)]
+    sites = np.array([(x - 10.0 if x <= 0 else x + 10.0, y) for x in xs for y in ys])
+    pick = rng.choice(len(sites), size=n, replace=False)
+    theta = rng.uniform(0.0, 2.0 * math.pi, size=n)
+    return np.column_stack([sites[pick], theta])
+
+
+def packed_at_rod(n: int, spacing: float = 6.2) -> np.ndarray:
+    """The n hexagonal-lattice sites nearest to the vertical rod (not overlapping it), facing it."""
+    m = int(math.sqrt(n)) + 30
+    i, j = np.meshgrid(np.arange(-m, m + 1), np.arange(-m, m + 1))
+    x = (i + 0.5 * (j % 2)).ravel() * spacing + 0.5 * spacing
+    y = j.ravel() * spacing * math.sqrt(3) / 2
+    dist = np.hypot(x, np.clip(np.abs(y) - 48.0, 0.0, None))
+    keep = dist > 6.0
+    x, y, dist = x[keep], y[keep], dist[keep]
+    order = np.argsort(dist, kind="stable")[:n]
+    x, y = x[order], y[order]
+    theta = np.where(x < 0, 0.0, math.pi)  # heading towards the rod axis
+    return np.column_stack([x, y, theta])
+
+
+def bench(n: int, w: int, layout: str, steps: int, params: PhysicsParams) -> float:
+    rng = np.random.default_rng(0)
+    one = start_grid(n, rng) if layout == "grid" else packed_at_rod(n)
+    robots = np.repeat(one[None], w, axis=0)
+    rods = np.repeat(np.array([[[0.0, 0.0, math.pi / 2]]]), w, axis=0)
+    step(robots, rods, rng.integers(0, 4, size=(w, n)), params, rng=rng)  # compile / warm up
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        robots, rods = step(robots, rods, rng.integers(0, 4, size=(w, n)), params, rng=rng)
+    return (time.perf_counter() - t0) / (steps * w)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[30, 100, 200, 1000])
+    ap.add_argument("--w", type=int, nargs="+", default=[1, 32])
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--preset", default="reference", choices=["reference", "experiment"])
+    args = ap.parse_args()
+    params = getattr(PhysicsParams, args.preset)()
+    import numba
+
+    print(f"preset={args.preset} substeps={params.n_substeps} numba threads={numba.get_num_threads()}")
+    print(f"{'N':>5} {'W':>3} {'layout':>7} {'ms/world-step':>14} {'world-steps/s':>14} "
+          f"{'fortran ms':>11} {'speed-up':>9}")
+    for n in args.n:
+        for w in args.w:
+            for k, layout in enumerate(("grid", "packed")):
+                steps = max(1, args.steps if n <= 200 else args.steps // 3)
+                sec = bench(n, w, layout, steps, params)
+                ref = FORTRAN_MS.get(n, (math.nan, math.nan))[k]
+                print(f"{n:>5} {w:>3} {layout:>7} {sec * 1e3:>14.3f} {1.0 / sec:>14.1f} "
+                      f"{ref:>11.1f} {ref / (sec * 1e3):>8.1f}x", flush=True)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak resident memory: {peak_mb:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

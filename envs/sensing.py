@@ -1,0 +1,422 @@
+"""Cone perception and touch (MODEL.md §3): what each robot sees of robots, rods, target and obstacles.
+
+Pure numpy arrays in, numpy arrays out, with numba kernels parallel over observers. The TorchRL
+env calls :func:`observe` on the post-step physical state every step; the rig backend calls the
+same function on tracked states.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+__all__ = [
+    "observe",
+    "rod_beads",
+    "rod_distance",
+    "PART_SIZE",
+    "ROBOT_SIGMA_UM",
+    "TOUCH_DISTANCE_UM",
+    "MAX_CONE_ANGLE",
+]
+
+PART_SIZE = 0.01
+"""Size that sets an object's angular half-width ``w = atan2(PART_SIZE, r) / 2`` (the authors'
+``part_size`` and ``part_size_rod`` defaults): objects are effectively points."""
+ROBOT_SIGMA_UM = 6.0
+"""Weight scale of a seen robot, um (``true_ss``); beads, target points and obstacles use the bead
+spacing instead (MODEL.md §3.2 item 3)."""
+TOUCH_DISTANCE_UM = 1.25 * 6.8
+"""A robot touches the rod when its nearest bead is at most this far, um; robots closer than this
+to each other pass touch along (MODEL.md §3.5)."""
+MAX_CONE_ANGLE = 2.0 * math.pi + 0.01
+"""Largest accepted total cone angle, rad (the transport task uses 6.2832, just above 2 pi)."""
+
+_TWO_PI = 2.0 * math.pi
+
+
+# --------------------------------------------------------------------------------------------
+# Kernels
+
+
+# atan(z) ~ z * P(z^2) on |z| <= tan(pi/8), least-squares fit: |error| < 1.5e-13 rad.
+_ATAN_C0 = 0.9999999999939927
+_ATAN_C1 = -0.3333333316356545
+_ATAN_C2 = 0.19999985961372943
+_ATAN_C3 = -0.1428519066399603
+_ATAN_C4 = 0.11100676979994663
+_ATAN_C5 = -0.08971411399165521
+_ATAN_C6 = 0.06892275926399628
+_ATAN_C7 = -0.03638483533015737
+_TAN_PI_8 = math.tan(math.pi / 8.0)
+_BEARING_EPS = 1e-9
+_OUT_OF_VIEW = 100.0  # a bearing beyond every cone (|alpha| <= pi + 0.005 inside): "not seen"
+"""Bound on |fast bearing - the authors' bearing|, rad: the polynomial's 1.5e-13 plus rounding in
+the rotation and in ``atan2(dy, dx) - theta`` for headings up to ~1e5 rad of winding."""
+
+
+@njit(cache=True, error_model="numpy")
+def _fast_bearing(lx, ly):
+    """atan2(ly, lx) in [-pi, pi] without a libm call (branch-free, so loops over it vectorise)."""
+    ax = abs(lx)
+    ay = abs(ly)
+    big = max(max(ax, ay), 1e-300)
+    a = min(ax, ay) / big  # in [0, 1]
+    reduce = a > _TAN_PI_8
+    z = (a - 1.0) / (a + 1.0) if reduce else a  # atan(a) = pi/4 + atan((a-1)/(a+1))
+    u = z * z
+    p = _ATAN_C7
+    p = p * u + _ATAN_C6
+    p = p * u + _ATAN_C5
+    p = p * u + _ATAN_C4
+    p = p * u + _ATAN_C3
+    p = p * u + _ATAN_C2
+    p = p * u + _ATAN_C1
+    p = p * u + _ATAN_C0
+    ang = z * p + (0.25 * math.pi if reduce else 0.0)
+    ang = 0.5 * math.pi - ang if ay > ax else ang
+    ang = math.pi - ang if lx < 0.0 else ang
+    return -ang if ly < 0.0 else ang
+
+
+@njit(cache=True, error_model="numpy")
+def _add_object(acc, off, dx, dy, theta, sigma, edges):
+    """Add one object at offset (dx, dy) um from an observer heading ``theta`` to ``acc[off:]``.
+
+    The exact rule of MODEL.md §3.2, as the authors compute it: v = min(sigma / r, 1) spread over
+    the cones by the overlap of [alpha - w, alpha + w] with each cone.
+    """
+    cones = edges.shape[0] - 1
+    half = -edges[0]
+    r = math.sqrt(dx * dx + dy * dy) + 1e-10
+    t = (math.atan2(dy, dx) - theta) / _TWO_PI
+    alpha = (t - math.floor(t + 0.5)) * _TWO_PI  # the authors' wrap into [-pi, pi)
+    w = 0.5 * math.atan2(PART_SIZE, r)
+    if abs(alpha) >= half + w:
+        return
+    v = min(sigma / r, 1.0)
+    lo = alpha - w
+    hi = alpha + w
+    for k in range(cones):
+        overlap = min(hi, edges[k + 1]) - max(lo, edges[k])
+        if overlap > 0.0:
+            acc[off + k] += v * overlap / (2.0 * w)
+
+
+@njit(cache=True, error_model="numpy")
+def _add_block(acc, off, alpha, dist, start, stop, obj_x, obj_y, xi, yi, theta, sigma, edges,
+               dc):
+    """Add objects start..stop-1 of one observer's pass-1 arrays to the block at ``acc[off:]``.
+
+    An object whose interval [alpha - w, alpha + w] provably lies inside one cone, away from the
+    +-pi seam, adds its whole weight there (overlap / 2w = 1); w <= PART_SIZE / (2 r) since
+    atan(x) <= x. Objects on or near a cone edge or the seam (a fraction ~1e-3) take the exact
+    rule.
+    """
+    cones = edges.shape[0] - 1
+    half = -edges[0]
+    for q in range(start, stop):
+        a = alpha[q]
+        r = dist[q]
+        margin = 0.5 * PART_SIZE / r * (1.0 + 1e-12) + _BEARING_EPS
+        if abs(a) >= half + margin:
+            continue  # outside every cone, whatever the exact bearing
+        k = int(math.floor((a + half) / dc))
+        if (0 <= k < cones and a - margin >= edges[k] and a + margin <= edges[k + 1]
+                and abs(a) + margin < math.pi):
+            acc[off + k] += min(sigma / r, 1.0)
+        else:
+            _add_object(acc, off, obj_x[q] - xi, obj_y[q] - yi, theta, sigma, edges)
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _observe_kernel(robots, present, obj_x, obj_y, team, n_rods, n_beads, n_target, edges,
+                    sigma_bead, n_chunks, out):
+    """Fill ``out`` float64 (W, N, blocks * cones), zeroed by the caller.
+
+    obj_x, obj_y (W, P): every object of a world, in the order robots (N), rod beads (n_rods *
+    n_beads, rod by rod), target points (n_target, 0 when there is no target block), obstacles
+    (the rest; their block is the last one of ``out`` when it has room for it).
+    Per observer, pass 1 computes bearing and distance of all P objects in a branch-free loop
+    (SIMD), pass 2 bins them. ``out`` is float64 because storing into a float32 array from this
+    loop made the kernel about 6x slower (numba 0.68); the caller casts.
+    """
+    n_worlds, n = robots.shape[0], robots.shape[1]
+    n_obj = obj_x.shape[1]
+    cones = edges.shape[0] - 1
+    dc = (edges[cones] - edges[0]) / cones
+    width = out.shape[2]
+    rods_end = n + n_rods * n_beads
+    target_end = rods_end + n_target
+    total = n_worlds * n
+    n_chunks = max(min(n_chunks, total), 1)
+    for chunk in prange(n_chunks):
+        alpha = np.empty(n_obj)  # scratch per chunk, not per observer: allocation is not free
+        dist = np.empty(n_obj)
+        acc = np.empty(width)
+        for idx in range(chunk * total // n_chunks, (chunk + 1) * total // n_chunks):
+            wi = idx // n
+            i = idx - wi * n
+            if not present[wi, i]:
+                continue
+            xi = robots[wi, i, 0]
+            yi = robots[wi, i, 1]
+            th = robots[wi, i, 2]
+            c = math.cos(th)
+            s = math.sin(th)
+            ox = obj_x[wi]
+            oy = obj_y[wi]
+            for q in range(n_obj):  # pass 1
+                dx = ox[q] - xi
+                dy = oy[q] - yi
+                dist[q] = math.sqrt(dx * dx + dy * dy) + 1e-10
+                alpha[q] = _fast_bearing(c * dx + s * dy, c * dy - s * dx)
+            for j in range(n):  # the robots block sees present robots j != i only
+                if j == i or not present[wi, j]:
+                    alpha[j] = _OUT_OF_VIEW
+            acc[:] = 0.0
+            _add_block(acc, 0, alpha, dist, 0, n, ox, oy, xi, yi, th, ROBOT_SIGMA_UM, edges, dc)
+            own = team[wi, i]
+            for rr in range(n_rods):
+                if own < 0 or own == rr:
+                    start = n + rr * n_beads
+                    _add_block(acc, cones, alpha, dist, start, start + n_beads, ox, oy,
+                               xi, yi, th, sigma_bead, edges, dc)
+            off = 2 * cones
+            if n_target > 0:
+                _add_block(acc, off, alpha, dist, rods_end, target_end, ox, oy, xi, yi,
+                           th, sigma_bead, edges, dc)
+                off += cones
+            if off < width:
+                _add_block(acc, off, alpha, dist, target_end, n_obj, ox, oy, xi, yi, th,
+                           sigma_bead, edges, dc)
+            for k in range(width):
+                out[wi, i, k] = acc[k]
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _nearest_bead_kernel(robots, beads, out):
+    """out[w, i] = distance from robot i to its nearest bead of any rod (inf without rods)."""
+    n_worlds, n = robots.shape[0], robots.shape[1]
+    n_rods, n_beads = beads.shape[1], beads.shape[2]
+    for idx in prange(n_worlds * n):
+        wi = idx // n
+        i = idx - wi * n
+        best = np.inf
+        for rr in range(n_rods):
+            for m in range(n_beads):
+                dx = beads[wi, rr, m, 0] - robots[wi, i, 0]
+                dy = beads[wi, rr, m, 1] - robots[wi, i, 1]
+                best = min(best, dx * dx + dy * dy)
+        out[wi, i] = math.sqrt(best)
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _touch_kernel(robots, present, near, touch_um, out):
+    """out[w, i] = robot i touches a rod or is chained to one through robots closer than touch_um.
+
+    A flood fill from the touching robots over the contact graph of present robots: O(N^2) per
+    world at worst, no N x N matrix.
+    """
+    n_worlds, n = robots.shape[0], robots.shape[1]
+    lim2 = touch_um * touch_um
+    for wi in prange(n_worlds):
+        stack = np.empty(n, np.int64)
+        top = 0
+        for i in range(n):
+            if present[wi, i] and near[wi, i] <= touch_um:
+                out[wi, i] = True
+                stack[top] = i
+                top += 1
+        while top > 0:
+            top -= 1
+            i = stack[top]
+            for j in range(n):
+                if present[wi, j] and not out[wi, j]:
+                    dx = robots[wi, j, 0] - robots[wi, i, 0]
+                    dy = robots[wi, j, 1] - robots[wi, i, 1]
+                    if dx * dx + dy * dy < lim2:
+                        out[wi, j] = True
+                        stack[top] = j
+                        top += 1
+
+
+# --------------------------------------------------------------------------------------------
+# Input checks (cheap: shapes, dtypes, finiteness)
+
+
+def _real_array(name, x, ndim, last):
+    """x as a float64 array with ``ndim`` dims and last dim ``last`` (None = any), or raise."""
+    if x is None:
+        raise TypeError(f"{name} must be an array, got None")
+    a = np.asarray(x)
+    if a.dtype.kind not in "fiu":
+        raise TypeError(f"{name} must hold real numbers, got dtype {a.dtype}")
+    if a.ndim != ndim or (last is not None and a.shape[-1] != last):
+        want = "(" + ", ".join(["..."] * (ndim - 1) + [str(last) if last else "..."]) + ")"
+        raise ValueError(f"{name} must have shape {want} ({ndim} dims), got {a.shape}")
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _check_finite(name, a):
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} holds non-finite values (nan or inf)")
+
+
+def _check_world_count(name, a, n_worlds):
+    if a.shape[0] != n_worlds:
+        raise ValueError(f"{name} has {a.shape[0]} worlds (dim 0) but robots has {n_worlds}")
+
+
+def _bead_geometry(rod_length_um, n_beads):
+    if isinstance(n_beads, bool) or not isinstance(n_beads, numbers.Integral):
+        raise TypeError(f"n_beads must be an int, got {type(n_beads).__name__}")
+    if n_beads < 2:
+        raise ValueError(f"n_beads must be >= 2, got {n_beads}")
+    if not isinstance(rod_length_um, numbers.Real) or not (0.0 < rod_length_um < math.inf):
+        raise ValueError(f"rod_length_um must be a finite number > 0, got {rod_length_um!r}")
+    return float(rod_length_um) / (n_beads - 1)
+
+
+def _robots_rods(robots, rods):
+    robots = _real_array("robots", robots, 3, 3)
+    rods = _real_array("rods", rods, 3, 3)
+    _check_world_count("rods", rods, robots.shape[0])
+    _check_finite("rods", rods)
+    return robots, rods
+
+
+def _segment_points(poses, spacing, n_beads):
+    """poses (..., 3) centre x, y and angle -> (..., n_beads, 2) points along the axis (MODEL.md §1.2)."""
+    offsets = (np.arange(n_beads) - 0.5 * (n_beads - 1)) * spacing  # (M,)
+    axis = np.stack([np.cos(poses[..., 2]), np.sin(poses[..., 2])], axis=-1)  # (..., 2)
+    return poses[..., None, :2] + offsets[:, None] * axis[..., None, :]
+
+
+# --------------------------------------------------------------------------------------------
+# Public API
+
+
+def rod_beads(rods, rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarray:
+    """Bead positions of rigid rods, um.
+
+    rods (W, R, 3): centre X, Y (um) and axis angle phi (rad). Bead j (0-based) sits at
+    centre + (j - (n_beads - 1) / 2) * d * (cos phi, sin phi), d = rod_length_um / (n_beads - 1).
+    Returns float64 (W, R, n_beads, 2).
+    """
+    spacing = _bead_geometry(rod_length_um, n_beads)
+    rods = _real_array("rods", rods, 3, 3)
+    _check_finite("rods", rods)
+    return _segment_points(rods, spacing, n_beads)
+
+
+def rod_distance(robots, rods, rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarray:
+    """Distance from each robot to its nearest bead of any rod, um (``near2``, MODEL.md §3.5).
+
+    robots (W, N, 3) x, y um and heading rad; rods (W, R, 3). Returns float64 (W, N); inf where
+    there are no rods, nan for a robot with non-finite coordinates.
+    """
+    spacing = _bead_geometry(rod_length_um, n_beads)
+    robots, rods = _robots_rods(robots, rods)
+    out = np.empty(robots.shape[:2])
+    _nearest_bead_kernel(robots, _segment_points(rods, spacing, n_beads), out)
+    return out
+
+
+def observe(robots, rods, *, cones: int, cone_angle: float, target=None, obstacles=None,
+            present=None, team=None, rod_length_um: float = 96.0,
+            n_beads: int = 60) -> tuple[np.ndarray, np.ndarray]:
+    """Cone observations and touch flags of every robot (MODEL.md §3).
+
+    robots (W, N, 3): x_um, y_um, heading theta_rad (CCW from +x, any winding).
+    rods (W, R, 3): centre X_um, Y_um, axis angle phi_rad; n_beads beads each (:func:`rod_beads`).
+    cones, cone_angle: K cones spanning cone_angle rad centred on the heading; cone 0 is the most
+        clockwise (the robot's right). cone_angle in (0, 2 pi + 0.01]; no wrap-around at +-pi.
+    target (W, 3) or None: centre and angle of the target segment, n_beads virtual points built
+        like a rod; adds a block.
+    obstacles (K, 2), (W, K, 2) or None: fixed points, um; adds a block (last).
+    present (W, N) bool or None (all present): absent robots are seen by no one and observe
+        nothing (zero row, touch False); their coordinates may be non-finite.
+    team (N,) or (W, N) int or None: robot i's rod block sees only rod team[i] (multi-rod task);
+        None: every robot sees every rod. Touch always counts every rod.
+
+    Returns obs float32 (W, N, blocks * cones), blocks in the order robots, rod, target (if
+    given), obstacles (if given); and touch bool (W, N): nearest bead within 8.5 um, propagated
+    through chains of present robots closer than 8.5 um to each other.
+    """
+    spacing = _bead_geometry(rod_length_um, n_beads)
+    if isinstance(cones, bool) or not isinstance(cones, numbers.Integral):
+        raise TypeError(f"cones must be an int, got {type(cones).__name__}")
+    if cones < 1:
+        raise ValueError(f"cones must be >= 1, got {cones}")
+    if not isinstance(cone_angle, numbers.Real) or not (0.0 < cone_angle <= MAX_CONE_ANGLE):
+        raise ValueError(f"cone_angle must be a number in (0, 2*pi + 0.01] rad, got {cone_angle!r}")
+    robots, rods = _robots_rods(robots, rods)
+    n_worlds, n = robots.shape[:2]
+    n_rods = rods.shape[1]
+
+    if present is None:
+        present = np.ones((n_worlds, n), dtype=bool)
+        _check_finite("robots", robots)
+    else:
+        present = np.asarray(present)
+        if present.dtype != np.bool_:
+            raise TypeError(f"present must be a bool array, got dtype {present.dtype}")
+        if present.shape != (n_worlds, n):
+            raise ValueError(f"present must have shape {(n_worlds, n)} (W, N), got {present.shape}")
+        present = np.ascontiguousarray(present)
+        if not np.isfinite(robots).all():
+            _check_finite("robots (present rows)", robots[present])
+
+    if team is None:
+        team = np.full((n_worlds, n), -1, dtype=np.int64)
+    else:
+        team = np.asarray(team)
+        if team.dtype.kind not in "iu":
+            raise TypeError(f"team must be an integer array, got dtype {team.dtype}")
+        if team.shape not in ((n,), (n_worlds, n)):
+            raise ValueError(f"team must have shape {(n,)} or {(n_worlds, n)}, got {team.shape}")
+        if team.size and (team.min() < 0 or team.max() >= n_rods):
+            raise ValueError(f"team values must index the {n_rods} rods (0..{n_rods - 1}), "
+                             f"got range {team.min()}..{team.max()}")
+        team = np.ascontiguousarray(np.broadcast_to(team, (n_worlds, n)), dtype=np.int64)
+
+    blocks = 2
+    if target is None:
+        target_pts = np.zeros((n_worlds, 0, 2))
+    else:
+        target = _real_array("target", target, 2, 3)
+        _check_world_count("target", target, n_worlds)
+        _check_finite("target", target)
+        target_pts = _segment_points(target, spacing, n_beads)
+        blocks += 1
+    if obstacles is None:
+        obstacles = np.zeros((n_worlds, 0, 2))
+    else:
+        obstacles = np.asarray(obstacles)
+        if obstacles.ndim == 2:
+            obstacles = np.broadcast_to(obstacles, (n_worlds,) + obstacles.shape)
+        obstacles = _real_array("obstacles", obstacles, 3, 2)
+        _check_world_count("obstacles", obstacles, n_worlds)
+        _check_finite("obstacles", obstacles)
+        blocks += 1
+
+    beads = _segment_points(rods, spacing, n_beads)  # (W, R, M, 2)
+    # every object of a world as one SoA list: robots, rod beads, target points, obstacles
+    parts = [robots[..., :2], beads.reshape(n_worlds, -1, 2), target_pts, obstacles]
+    objects = np.concatenate(parts, axis=1)  # (W, P, 2)
+    obj_x = np.ascontiguousarray(objects[..., 0])
+    obj_y = np.ascontiguousarray(objects[..., 1])
+    edges = -0.5 * cone_angle + cone_angle * np.arange(cones + 1) / cones  # e_k, MODEL.md §3.1
+    obs = np.zeros((n_worlds, n, blocks * cones))
+    _observe_kernel(robots, present, obj_x, obj_y, team, n_rods, n_beads, target_pts.shape[1],
+                    edges, spacing, 16 * numba.get_num_threads(), obs)
+    near = np.empty((n_worlds, n))
+    _nearest_bead_kernel(robots, beads, near)
+    touch = np.zeros((n_worlds, n), dtype=bool)
+    _touch_kernel(robots, present, near, TOUCH_DISTANCE_UM, touch)
+    return obs.astype(np.float32), touch
