@@ -162,10 +162,11 @@ def _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx):
 
 @njit(cache=True, inline="always")
 def _bead_range(t, half, d, m):
-    """Index range [lo, hi] of beads within `half` of axial coordinate t (padded by one)."""
+    """Index range [lo, hi] of the beads within `half` of axial coordinate t. A bead lost to
+    rounding at the very edge would sit at r = sigma_c, where the kernel is zero."""
     c = 0.5 * (m - 1)
-    lo = int(math.ceil((t - half) / d + c)) - 1
-    hi = int(math.floor((t + half) / d + c)) + 1
+    lo = int(math.ceil((t - half) / d + c))
+    hi = int(math.floor((t + half) / d + c))
     if lo < 0:
         lo = 0
     if hi > m - 1:
@@ -174,12 +175,15 @@ def _bead_range(t, half, d, m):
 
 
 @njit(cache=True)
-def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0):
+def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0, phi):
     """Exact fixed point of the authors' friction iteration (MODEL.md §2.3 step 8).
 
-    Solves zpar*u = A + sum_i clip(zeta*(u_i - u), -cap_i, cap_i) for the rod's axial velocity u.
-    The right side is monotone and piecewise linear, so a bracketed Newton iteration lands on the
-    root exactly once u is on the root's linear piece (usually 1-3 steps from the warm start).
+    Solves zpar*u = A + sum_i clip(zeta*(u_i - u), -cap_i, cap_i) for the rod's axial velocity u
+    and writes each robot's friction phi_i = clip(zeta*(u_i - u), -cap_i, cap_i). The right side
+    is monotone and piecewise linear, so a bracketed Newton iteration lands on the root exactly
+    once u is on the root's linear piece (usually one step from the previous substep's u).
+    The authors' own iteration (u_rod from the previous sweep's friction) diverges whenever the
+    sticking robots' drag exceeds the rod's, and then stops after 101 sweeps off the fixed point.
     """
     u = u0
     lo = -math.inf
@@ -194,12 +198,13 @@ def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0):
         for m in range(n_touch):
             z = zeta * (u_rob[m] - u)
             if z > cap[m]:
-                s += cap[m]
+                z = cap[m]
             elif z < -cap[m]:
-                s -= cap[m]
+                z = -cap[m]
             else:
-                s += z
                 n_stick += 1
+            phi[m] = z
+            s += z
         h = zpar * u - a_force - s
         if abs(h) <= tol + 1e-13 * zpar * abs(u):
             break
@@ -257,16 +262,18 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
     fx = np.zeros(n)
     fy = np.zeros(n)
     om = np.zeros(n)
-    fperp = np.zeros((n, max(n_rod, 1)))
+    fperp = np.zeros((n, max(n_rod, 1)))  # normal contact force, valid for listed touches
     frx = np.zeros(n_rod)
     fry = np.zeros(n_rod)
     trq = np.zeros(n_rod)
     ce = np.empty(n_rod)
     se = np.empty(n_rod)
     u_rod_prev = np.zeros(n_rod)
-    touch_idx = np.empty(n, dtype=np.int64)
+    touch_idx = np.empty((max(n_rod, 1), n), dtype=np.int64)
+    n_touch = np.zeros(max(n_rod, 1), dtype=np.int64)
     u_rob = np.empty(n)
     caps = np.empty(n)
+    phi = np.empty(n)
     nbr_ptr = np.zeros(n + 1, dtype=np.int64)
     nbr_idx = np.empty(_NBR_CAP * n, dtype=np.int64)
     obs_ptr = np.zeros(n + 1, dtype=np.int64)
@@ -296,6 +303,7 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
             frx[r] = 0.0
             fry[r] = 0.0
             trq[r] = 0.0
+            n_touch[r] = 0
         # 1. thermal + speed noise (3 draws per robot, present or not, so streams stay aligned),
         #    then self-propulsion and turning (MODEL.md §2.3 steps 1 and 5; sums commute)
         if noisy:
@@ -304,8 +312,6 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
             fx[i] = 0.0
             fy[i] = 0.0
             om[i] = 0.0
-            for r in range(n_rod):
-                fperp[i, r] = 0.0
             if noisy:
                 n1 = nz[3 * i]
                 n2 = nz[3 * i + 1]
@@ -407,7 +413,9 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                         g_sum += g
                 if g_sum == 0.0:
                     continue
-                fperp[i, r] += g_sum * abs(h)
+                fperp[i, r] = g_sum * abs(h)
+                touch_idx[r, n_touch[r]] = i
+                n_touch[r] += 1
                 f_par *= 1.0 - mu_t
                 tx = f_par * ex - f_nrm * ey
                 ty = f_par * ey + f_nrm * ex
@@ -475,27 +483,23 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
         # 8. Coulomb friction along each rod: exact fixed point of the authors' iteration
         if mu_f > 0.0:
             for r in range(n_rod):
-                ex, ey = ce[r], se[r]
-                n_touch = 0
-                for i in range(n):
-                    if fperp[i, r] > 0.0:
-                        touch_idx[n_touch] = i
-                        u_rob[n_touch] = (fx[i] * ex + fy[i] * ey) / zeta
-                        caps[n_touch] = mu_f * fperp[i, r]
-                        n_touch += 1
-                if n_touch == 0:
+                nt = n_touch[r]
+                if nt == 0:
                     continue
+                ex, ey = ce[r], se[r]
+                for m in range(nt):
+                    i = touch_idx[r, m]
+                    u_rob[m] = (fx[i] * ex + fy[i] * ey) / zeta
+                    caps[m] = mu_f * fperp[i, r]
                 a_force = frx[r] * ex + fry[r] * ey
-                u = _solve_friction(n_touch, u_rob, caps, a_force, zeta, prm[P_ZPAR], u_rod_prev[r])
-                u_rod_prev[r] = u
+                u_rod_prev[r] = _solve_friction(nt, u_rob, caps, a_force, zeta, prm[P_ZPAR],
+                                                u_rod_prev[r], phi)
                 total = 0.0
-                for m in range(n_touch):
-                    z = zeta * (u_rob[m] - u)
-                    phi = min(max(z, -caps[m]), caps[m])
-                    i = touch_idx[m]
-                    fx[i] -= phi * ex
-                    fy[i] -= phi * ey
-                    total += phi
+                for m in range(nt):
+                    i = touch_idx[r, m]
+                    fx[i] -= phi[m] * ex
+                    fy[i] -= phi[m] * ey
+                    total += phi[m]
                 frx[r] += total * ex
                 fry[r] += total * ey
         # 9. move robots

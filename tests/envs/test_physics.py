@@ -241,7 +241,7 @@ def test_friction_solution_is_the_fixed_point():
         u_rob = rng.normal(0, 5, n)
         cap = rng.uniform(0, 3000, n)
         a = rng.normal(0, 3000)
-        u = _solve_friction(n, u_rob, cap, a, zeta, zpar, rng.normal())
+        u = _solve_friction(n, u_rob, cap, a, zeta, zpar, rng.normal(), np.empty(n))
         residual = zpar * u - a - np.clip(zeta * (u_rob - u), -cap, cap).sum()
         assert abs(residual) < 1e-9 * (abs(a) + cap.sum())
 
