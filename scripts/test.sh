@@ -10,10 +10,17 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
   "$VENV/bin/python" -m pip install -q --upgrade pip
 fi
+VENV=$(cd "$VENV" && pwd)
 "$VENV/bin/python" -m pip install -q -e ".[test]"
 # Layering contracts (STYLE.md): core never imports envs/rigs, envs never imports rigs,
 # the physics engine never imports torch.
-"$VENV/bin/lint-imports" --config pyproject.toml
+# import-linter reads the package tree from disk, and envs/ and rigs/ only become subfolders of
+# swarm_rl/ in a real install: lint a throw-away regular install of the current tree.
+lint_dir=$(mktemp -d)
+trap 'rm -rf "$lint_dir"' EXIT
+"$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation --target "$lint_dir" . 2>/dev/null
+rm -rf build
+(cd "$lint_dir" && PYTHONPATH="$lint_dir" "$VENV/bin/lint-imports" --no-cache "$OLDPWD/pyproject.toml")
 set +e
 "$VENV/bin/pytest" "$@"
 rc=$?
