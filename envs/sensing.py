@@ -1,8 +1,8 @@
-"""Cone perception and touch (MODEL.md §3): what each robot sees of robots, rods, target and obstacles.
+"""Cone perception and touch (MODEL.md §3): what robots see of robots, rods, target and obstacles.
 
-Pure numpy arrays in, numpy arrays out, with numba kernels parallel over observers. The TorchRL
-env calls :func:`observe` on the post-step physical state every step; the rig backend calls the
-same function on tracked states.
+Pure numpy arrays in, numpy arrays out; the work runs in numba kernels (split over numba threads
+for large swarms). The TorchRL env calls :func:`observe` on the post-step physical state every
+step; the rig backend calls the same function on tracked states.
 """
 
 from __future__ import annotations
@@ -54,9 +54,16 @@ _ATAN_C6 = 0.06892275926399628
 _ATAN_C7 = -0.03638483533015737
 _TAN_PI_8 = math.tan(math.pi / 8.0)
 _BEARING_EPS = 1e-9
-_OUT_OF_VIEW = 100.0  # a bearing beyond every cone (|alpha| <= pi + 0.005 inside): "not seen"
 """Bound on |fast bearing - the authors' bearing|, rad: the polynomial's 1.5e-13 plus rounding in
 the rotation and in ``atan2(dy, dx) - theta`` for headings up to ~1e5 rad of winding."""
+_PARALLEL_MIN_PAIRS = 1 << 18
+"""Observer-object pairs from which :func:`observe` splits the rows over numba threads (about
+5 ms of work at one thread). Smaller calls such as the env's W=32, N=30 (85k pairs, ~1 ms) run
+on the calling thread, where waking the pool, and any other process busy on the cores, would
+cost about as much as the split saves. ``numba.set_num_threads(1)`` turns the split off."""
+
+# error_model="numpy" on every kernel: Python's zero-division checks keep LLVM from vectorising
+# the loops (the kernel ran ~5x slower with them).
 
 
 @njit(cache=True, error_model="numpy")
@@ -108,102 +115,128 @@ def _add_object(acc, off, dx, dy, theta, sigma, edges):
 
 
 @njit(cache=True, error_model="numpy")
-def _add_block(acc, off, alpha, dist, start, stop, obj_x, obj_y, xi, yi, theta, sigma, edges,
-               dc):
-    """Add objects start..stop-1 of one observer's pass-1 arrays to the block at ``acc[off:]``.
+def _edge(k, cones, cone_angle):
+    """Cone edge e_k = -C/2 + C k / K, rad (MODEL.md §3.1); k may be a float holding an int."""
+    return -0.5 * cone_angle + cone_angle * k / cones
 
-    An object whose interval [alpha - w, alpha + w] provably lies inside one cone, away from the
-    +-pi seam, adds its whole weight there (overlap / 2w = 1); w <= PART_SIZE / (2 r) since
-    atan(x) <= x. Objects on or near a cone edge or the seam (a fraction ~1e-3) take the exact
-    rule.
+
+@njit(cache=True, error_model="numpy")
+def _bin_block(acc, off, bins, inv_r, start, stop, sigma, hist, obj_x, obj_y, xi, yi, theta,
+               edges):
+    """Add objects start..stop-1 to the block at ``acc[off:]`` from their pass-1 ``bins``.
+
+    bins[q] < K: the whole weight min(sigma / r, 1) goes to that cone; K: not seen; K + 1: on or
+    near an edge or the +-pi seam, so the exact rule decides. ``hist`` is (K + 1,) scratch.
     """
     cones = edges.shape[0] - 1
-    half = -edges[0]
+    hist[:] = 0.0
     for q in range(start, stop):
-        a = alpha[q]
-        r = dist[q]
-        margin = 0.5 * PART_SIZE / r * (1.0 + 1e-12) + _BEARING_EPS
-        if abs(a) >= half + margin:
-            continue  # outside every cone, whatever the exact bearing
-        k = int(math.floor((a + half) / dc))
-        if (0 <= k < cones and a - margin >= edges[k] and a + margin <= edges[k + 1]
-                and abs(a) + margin < math.pi):
-            acc[off + k] += min(sigma / r, 1.0)
+        b = bins[q]
+        if b == cones + 1:  # rare (~1e-3 of objects): the exact rule into hist[:K]
+            _add_object(hist, 0, obj_x[q] - xi, obj_y[q] - yi, theta, sigma, edges)
         else:
-            _add_object(acc, off, obj_x[q] - xi, obj_y[q] - yi, theta, sigma, edges)
+            hist[b] += min(sigma * inv_r[q], 1.0)
+    for k in range(cones):
+        acc[off + k] += hist[k]
 
 
-@njit(parallel=True, cache=True, error_model="numpy")
-def _observe_kernel(robots, present, obj_x, obj_y, team, n_rods, n_beads, n_target, edges,
-                    sigma_bead, n_chunks, out):
-    """Fill ``out`` float64 (W, N, blocks * cones), zeroed by the caller.
+@njit(cache=True, error_model="numpy")
+def _observe_rows(lo, hi, robots, present, obj_x, obj_y, team, n_rods, n_beads, n_target, cones,
+                  cone_angle, sigma_bead, out):
+    """Fill rows lo..hi-1 of ``out`` viewed as (W * N, blocks * cones); absent rows stay as given.
 
     obj_x, obj_y (W, P): every object of a world, in the order robots (N), rod beads (n_rods *
-    n_beads, rod by rod), target points (n_target, 0 when there is no target block), obstacles
-    (the rest; their block is the last one of ``out`` when it has room for it).
-    Per observer, pass 1 computes bearing and distance of all P objects in a branch-free loop
-    (SIMD), pass 2 bins them. ``out`` is float64 because storing into a float32 array from this
-    loop made the kernel about 6x slower (numba 0.68); the caller casts.
+    n_beads, rod by rod), target points (n_target; 0 = no target block), obstacles (the rest;
+    their block is the last one of ``out`` when it has room for it).
+    Per observer, pass 1 finds the cone of every object in a branch-free loop that vectorises:
+    an object whose interval [alpha - w, alpha + w] provably lies inside one cone, away from the
+    +-pi seam, has overlap / 2w = 1 there, which needs only the bound w <= PART_SIZE / (2 r)
+    (atan x <= x) and a bearing good to _BEARING_EPS. Pass 2 sums the weights block by block
+    in float64 and stores them in ``out``'s dtype.
     """
-    n_worlds, n = robots.shape[0], robots.shape[1]
+    n = robots.shape[1]
     n_obj = obj_x.shape[1]
-    cones = edges.shape[0] - 1
-    dc = (edges[cones] - edges[0]) / cones
     width = out.shape[2]
+    half = 0.5 * cone_angle
+    inv_dc = cones / cone_angle
+    top = cones - 1.0
+    seen_not_binned = cones + 1.0
+    margin_per_inv_r = 0.5 * PART_SIZE * (1.0 + 1e-12)  # the factor covers rounding of atan
+    edges = np.empty(cones + 1)
+    for k in range(cones + 1):
+        edges[k] = _edge(float(k), cones, cone_angle)
     rods_end = n + n_rods * n_beads
     target_end = rods_end + n_target
-    total = n_worlds * n
-    n_chunks = max(min(n_chunks, total), 1)
-    for chunk in prange(n_chunks):
-        alpha = np.empty(n_obj)  # scratch per chunk, not per observer: allocation is not free
-        dist = np.empty(n_obj)
-        acc = np.empty(width)
-        for idx in range(chunk * total // n_chunks, (chunk + 1) * total // n_chunks):
-            wi = idx // n
-            i = idx - wi * n
-            if not present[wi, i]:
-                continue
-            xi = robots[wi, i, 0]
-            yi = robots[wi, i, 1]
-            th = robots[wi, i, 2]
-            c = math.cos(th)
-            s = math.sin(th)
-            ox = obj_x[wi]
-            oy = obj_y[wi]
-            for q in range(n_obj):  # pass 1
-                dx = ox[q] - xi
-                dy = oy[q] - yi
-                dist[q] = math.sqrt(dx * dx + dy * dy) + 1e-10
-                alpha[q] = _fast_bearing(c * dx + s * dy, c * dy - s * dx)
-            for j in range(n):  # the robots block sees present robots j != i only
-                if j == i or not present[wi, j]:
-                    alpha[j] = _OUT_OF_VIEW
-            acc[:] = 0.0
-            _add_block(acc, 0, alpha, dist, 0, n, ox, oy, xi, yi, th, ROBOT_SIGMA_UM, edges, dc)
-            own = team[wi, i]
-            for rr in range(n_rods):
-                if own < 0 or own == rr:
-                    start = n + rr * n_beads
-                    _add_block(acc, cones, alpha, dist, start, start + n_beads, ox, oy,
-                               xi, yi, th, sigma_bead, edges, dc)
-            off = 2 * cones
-            if n_target > 0:
-                _add_block(acc, off, alpha, dist, rods_end, target_end, ox, oy, xi, yi,
-                           th, sigma_bead, edges, dc)
-                off += cones
-            if off < width:
-                _add_block(acc, off, alpha, dist, target_end, n_obj, ox, oy, xi, yi, th,
-                           sigma_bead, edges, dc)
-            for k in range(width):
-                out[wi, i, k] = acc[k]
+    inv_r = np.empty(n_obj)  # scratch once per call, not per observer
+    bins = np.empty(n_obj, np.int64)
+    hist = np.empty(cones + 1)
+    acc = np.empty(width)
+    for idx in range(lo, hi):
+        wi = idx // n
+        i = idx - wi * n
+        if not present[wi, i]:
+            continue
+        xi = robots[wi, i, 0]
+        yi = robots[wi, i, 1]
+        th = robots[wi, i, 2]
+        c = math.cos(th)
+        s = math.sin(th)
+        ox = obj_x[wi]
+        oy = obj_y[wi]
+        for q in range(n_obj):  # pass 1; (c dx + s dy, c dy - s dx) is the observer's frame
+            dx = ox[q] - xi
+            dy = oy[q] - yi
+            inv = 1.0 / (math.sqrt(dx * dx + dy * dy) + 1e-10)
+            a = _fast_bearing(c * dx + s * dy, c * dy - s * dx)
+            margin = margin_per_inv_r * inv + _BEARING_EPS
+            kf = math.floor((a + half) * inv_dc)
+            kf = 0.0 if kf < 0.0 else (top if kf > top else kf)
+            inside = ((a - margin >= _edge(kf, cones, cone_angle))
+                      & (a + margin <= _edge(kf + 1.0, cones, cone_angle))
+                      & (abs(a) + margin < math.pi))
+            seen = abs(a) < half + margin
+            bins[q] = int(kf if inside else (seen_not_binned if seen else float(cones)))
+            inv_r[q] = inv
+        for j in range(n):  # the robots block sees present robots j != i only
+            if j == i or not present[wi, j]:
+                bins[j] = cones
+        acc[:] = 0.0
+        _bin_block(acc, 0, bins, inv_r, 0, n, ROBOT_SIGMA_UM, hist, ox, oy, xi, yi, th, edges)
+        own = team[wi, i]
+        for rr in range(n_rods):
+            if own < 0 or own == rr:
+                start = n + rr * n_beads
+                _bin_block(acc, cones, bins, inv_r, start, start + n_beads, sigma_bead, hist,
+                           ox, oy, xi, yi, th, edges)
+        off = 2 * cones
+        if n_target > 0:
+            _bin_block(acc, off, bins, inv_r, rods_end, target_end, sigma_bead, hist, ox, oy,
+                       xi, yi, th, edges)
+            off += cones
+        if off < width:
+            _bin_block(acc, off, bins, inv_r, target_end, n_obj, sigma_bead, hist, ox, oy, xi,
+                       yi, th, edges)
+        for k in range(width):
+            out[wi, i, k] = acc[k]
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
+def _observe_parallel(n_chunks, robots, present, obj_x, obj_y, team, n_rods, n_beads, n_target,
+                      cones, cone_angle, sigma_bead, out):
+    """:func:`_observe_rows` over all W * N rows, split into n_chunks contiguous runs of rows."""
+    total = robots.shape[0] * robots.shape[1]
+    for chunk in prange(n_chunks):
+        _observe_rows(chunk * total // n_chunks, (chunk + 1) * total // n_chunks, robots, present,
+                      obj_x, obj_y, team, n_rods, n_beads, n_target, cones, cone_angle,
+                      sigma_bead, out)
+
+
+@njit(cache=True, error_model="numpy")
 def _nearest_bead_kernel(robots, beads, out):
     """out[w, i] = distance from robot i to its nearest bead of any rod (inf without rods)."""
     n_worlds, n = robots.shape[0], robots.shape[1]
     n_rods, n_beads = beads.shape[1], beads.shape[2]
-    for idx in prange(n_worlds * n):
+    for idx in range(n_worlds * n):
         wi = idx // n
         i = idx - wi * n
         best = np.inf
@@ -215,7 +248,7 @@ def _nearest_bead_kernel(robots, beads, out):
         out[wi, i] = math.sqrt(best)
 
 
-@njit(parallel=True, cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _touch_kernel(robots, present, near, touch_um, out):
     """out[w, i] = robot i touches a rod or is chained to one through robots closer than touch_um.
 
@@ -224,7 +257,7 @@ def _touch_kernel(robots, present, near, touch_um, out):
     """
     n_worlds, n = robots.shape[0], robots.shape[1]
     lim2 = touch_um * touch_um
-    for wi in prange(n_worlds):
+    for wi in range(n_worlds):
         stack = np.empty(n, np.int64)
         top = 0
         for i in range(n):
@@ -249,16 +282,13 @@ def _touch_kernel(robots, present, near, touch_um, out):
 # Input checks (cheap: shapes, dtypes, finiteness)
 
 
-def _real_array(name, x, ndim, last):
-    """x as a float64 array with ``ndim`` dims and last dim ``last`` (None = any), or raise."""
-    if x is None:
-        raise TypeError(f"{name} must be an array, got None")
+def _real_array(name, x, want):
+    """x as a contiguous float64 array of shape ``want`` (letters: any size, ints: exact)."""
     a = np.asarray(x)
     if a.dtype.kind not in "fiu":
         raise TypeError(f"{name} must hold real numbers, got dtype {a.dtype}")
-    if a.ndim != ndim or (last is not None and a.shape[-1] != last):
-        want = "(" + ", ".join(["..."] * (ndim - 1) + [str(last) if last else "..."]) + ")"
-        raise ValueError(f"{name} must have shape {want} ({ndim} dims), got {a.shape}")
+    if a.ndim != len(want) or any(isinstance(w, int) and s != w for s, w in zip(a.shape, want)):
+        raise ValueError(f"{name} must have shape ({', '.join(map(str, want))}), got {a.shape}")
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
@@ -277,24 +307,89 @@ def _bead_geometry(rod_length_um, n_beads):
         raise TypeError(f"n_beads must be an int, got {type(n_beads).__name__}")
     if n_beads < 2:
         raise ValueError(f"n_beads must be >= 2, got {n_beads}")
-    if not isinstance(rod_length_um, numbers.Real) or not (0.0 < rod_length_um < math.inf):
+    if (isinstance(rod_length_um, bool) or not isinstance(rod_length_um, numbers.Real)
+            or not 0.0 < rod_length_um < math.inf):
         raise ValueError(f"rod_length_um must be a finite number > 0, got {rod_length_um!r}")
     return float(rod_length_um) / (n_beads - 1)
 
 
 def _robots_rods(robots, rods):
-    robots = _real_array("robots", robots, 3, 3)
-    rods = _real_array("rods", rods, 3, 3)
+    robots = _real_array("robots", robots, ("W", "N", 3))
+    rods = _real_array("rods", rods, ("W", "R", 3))
     _check_world_count("rods", rods, robots.shape[0])
     _check_finite("rods", rods)
     return robots, rods
 
 
 def _segment_points(poses, spacing, n_beads):
-    """poses (..., 3) centre x, y and angle -> (..., n_beads, 2) points along the axis (MODEL.md §1.2)."""
+    """poses (..., 3) centre x, y, angle -> (..., n_beads, 2) axis points (MODEL.md §1.2)."""
     offsets = (np.arange(n_beads) - 0.5 * (n_beads - 1)) * spacing  # (M,)
     axis = np.stack([np.cos(poses[..., 2]), np.sin(poses[..., 2])], axis=-1)  # (..., 2)
     return poses[..., None, :2] + offsets[:, None] * axis[..., None, :]
+
+
+def _check_cones(cones, cone_angle):
+    if isinstance(cones, bool) or not isinstance(cones, numbers.Integral):
+        raise TypeError(f"cones must be an int, got {type(cones).__name__}")
+    if cones < 1:
+        raise ValueError(f"cones must be >= 1, got {cones}")
+    if (isinstance(cone_angle, bool) or not isinstance(cone_angle, numbers.Real)
+            or not 0.0 < cone_angle <= MAX_CONE_ANGLE):
+        raise ValueError(f"cone_angle must be a number in (0, 2*pi + 0.01] rad, got {cone_angle!r}")
+
+
+def _present_mask(present, robots):
+    """present as a contiguous (W, N) bool array; robots must be finite where present."""
+    shape = robots.shape[:2]
+    if present is None:
+        _check_finite("robots", robots)
+        return np.ones(shape, dtype=bool)
+    present = np.asarray(present)
+    if present.dtype != np.bool_:
+        raise TypeError(f"present must be a bool array, got dtype {present.dtype}")
+    if present.shape != shape:
+        raise ValueError(f"present must have shape {shape} (W, N), got {present.shape}")
+    if not np.isfinite(robots).all():
+        _check_finite("robots (rows marked present)", robots[present])
+    return np.ascontiguousarray(present)
+
+
+def _team_array(team, n_worlds, n, n_rods):
+    """team as a contiguous (W, N) int64 array of rod indices; -1 everywhere (all rods) if None."""
+    if team is None:
+        return np.full((n_worlds, n), -1, dtype=np.int64)
+    team = np.asarray(team)
+    if team.dtype.kind not in "iu":
+        raise TypeError(f"team must be an integer array, got dtype {team.dtype}")
+    if team.shape not in ((n,), (n_worlds, n)):
+        raise ValueError(f"team must have shape {(n,)} or {(n_worlds, n)}, got {team.shape}")
+    if team.size and (team.min() < 0 or team.max() >= n_rods):
+        raise ValueError(f"team values must index the {n_rods} rods (0..{n_rods - 1}), "
+                         f"got values from {team.min()} to {team.max()}")
+    return np.ascontiguousarray(np.broadcast_to(team, (n_worlds, n)), dtype=np.int64)
+
+
+def _target_points(target, n_worlds, spacing, n_beads):
+    """(W, n_beads, 2) virtual points of the target segment, or (W, 0, 2) if target is None."""
+    if target is None:
+        return np.zeros((n_worlds, 0, 2))
+    target = _real_array("target", target, ("W", 3))
+    _check_world_count("target", target, n_worlds)
+    _check_finite("target", target)
+    return _segment_points(target, spacing, n_beads)
+
+
+def _obstacle_points(obstacles, n_worlds):
+    """(W, K, 2) obstacle positions from (K, 2) or (W, K, 2); (W, 0, 2) if obstacles is None."""
+    if obstacles is None:
+        return np.zeros((n_worlds, 0, 2))
+    obstacles = np.asarray(obstacles)
+    if obstacles.ndim == 2:  # the same points in every world
+        obstacles = np.broadcast_to(obstacles, (n_worlds,) + obstacles.shape)
+    obstacles = _real_array("obstacles", obstacles, ("W", "K", 2))
+    _check_world_count("obstacles", obstacles, n_worlds)
+    _check_finite("obstacles", obstacles)
+    return obstacles
 
 
 # --------------------------------------------------------------------------------------------
@@ -309,7 +404,7 @@ def rod_beads(rods, rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarra
     Returns float64 (W, R, n_beads, 2).
     """
     spacing = _bead_geometry(rod_length_um, n_beads)
-    rods = _real_array("rods", rods, 3, 3)
+    rods = _real_array("rods", rods, ("W", "R", 3))
     _check_finite("rods", rods)
     return _segment_points(rods, spacing, n_beads)
 
@@ -349,74 +444,30 @@ def observe(robots, rods, *, cones: int, cone_angle: float, target=None, obstacl
     through chains of present robots closer than 8.5 um to each other.
     """
     spacing = _bead_geometry(rod_length_um, n_beads)
-    if isinstance(cones, bool) or not isinstance(cones, numbers.Integral):
-        raise TypeError(f"cones must be an int, got {type(cones).__name__}")
-    if cones < 1:
-        raise ValueError(f"cones must be >= 1, got {cones}")
-    if not isinstance(cone_angle, numbers.Real) or not (0.0 < cone_angle <= MAX_CONE_ANGLE):
-        raise ValueError(f"cone_angle must be a number in (0, 2*pi + 0.01] rad, got {cone_angle!r}")
+    _check_cones(cones, cone_angle)
     robots, rods = _robots_rods(robots, rods)
     n_worlds, n = robots.shape[:2]
-    n_rods = rods.shape[1]
-
-    if present is None:
-        present = np.ones((n_worlds, n), dtype=bool)
-        _check_finite("robots", robots)
-    else:
-        present = np.asarray(present)
-        if present.dtype != np.bool_:
-            raise TypeError(f"present must be a bool array, got dtype {present.dtype}")
-        if present.shape != (n_worlds, n):
-            raise ValueError(f"present must have shape {(n_worlds, n)} (W, N), got {present.shape}")
-        present = np.ascontiguousarray(present)
-        if not np.isfinite(robots).all():
-            _check_finite("robots (present rows)", robots[present])
-
-    if team is None:
-        team = np.full((n_worlds, n), -1, dtype=np.int64)
-    else:
-        team = np.asarray(team)
-        if team.dtype.kind not in "iu":
-            raise TypeError(f"team must be an integer array, got dtype {team.dtype}")
-        if team.shape not in ((n,), (n_worlds, n)):
-            raise ValueError(f"team must have shape {(n,)} or {(n_worlds, n)}, got {team.shape}")
-        if team.size and (team.min() < 0 or team.max() >= n_rods):
-            raise ValueError(f"team values must index the {n_rods} rods (0..{n_rods - 1}), "
-                             f"got range {team.min()}..{team.max()}")
-        team = np.ascontiguousarray(np.broadcast_to(team, (n_worlds, n)), dtype=np.int64)
-
-    blocks = 2
-    if target is None:
-        target_pts = np.zeros((n_worlds, 0, 2))
-    else:
-        target = _real_array("target", target, 2, 3)
-        _check_world_count("target", target, n_worlds)
-        _check_finite("target", target)
-        target_pts = _segment_points(target, spacing, n_beads)
-        blocks += 1
-    if obstacles is None:
-        obstacles = np.zeros((n_worlds, 0, 2))
-    else:
-        obstacles = np.asarray(obstacles)
-        if obstacles.ndim == 2:
-            obstacles = np.broadcast_to(obstacles, (n_worlds,) + obstacles.shape)
-        obstacles = _real_array("obstacles", obstacles, 3, 2)
-        _check_world_count("obstacles", obstacles, n_worlds)
-        _check_finite("obstacles", obstacles)
-        blocks += 1
-
+    present = _present_mask(present, robots)
+    team = _team_array(team, n_worlds, n, rods.shape[1])
+    target_pts = _target_points(target, n_worlds, spacing, n_beads)  # (W, M or 0, 2)
+    obst_pts = _obstacle_points(obstacles, n_worlds)  # (W, K or 0, 2)
     beads = _segment_points(rods, spacing, n_beads)  # (W, R, M, 2)
-    # every object of a world as one SoA list: robots, rod beads, target points, obstacles
-    parts = [robots[..., :2], beads.reshape(n_worlds, -1, 2), target_pts, obstacles]
-    objects = np.concatenate(parts, axis=1)  # (W, P, 2)
+    # all objects of a world as one list (robots, rod beads, target points, obstacles), SoA
+    objects = np.concatenate([robots[..., :2], beads.reshape(n_worlds, -1, 2), target_pts,
+                              obst_pts], axis=1)  # (W, P, 2)
     obj_x = np.ascontiguousarray(objects[..., 0])
     obj_y = np.ascontiguousarray(objects[..., 1])
-    edges = -0.5 * cone_angle + cone_angle * np.arange(cones + 1) / cones  # e_k, MODEL.md §3.1
-    obs = np.zeros((n_worlds, n, blocks * cones))
-    _observe_kernel(robots, present, obj_x, obj_y, team, n_rods, n_beads, target_pts.shape[1],
-                    edges, spacing, 16 * numba.get_num_threads(), obs)
+    blocks = 2 + (target is not None) + (obstacles is not None)
+    obs = np.zeros((n_worlds, n, blocks * cones), dtype=np.float32)
+    args = (robots, present, obj_x, obj_y, team, rods.shape[1], n_beads, target_pts.shape[1],
+            int(cones), float(cone_angle), spacing, obs)
+    threads = numba.get_num_threads()
+    if threads > 1 and n_worlds * n * obj_x.shape[1] >= _PARALLEL_MIN_PAIRS:
+        _observe_parallel(min(8 * threads, n_worlds * n), *args)
+    else:
+        _observe_rows(0, n_worlds * n, *args)
     near = np.empty((n_worlds, n))
     _nearest_bead_kernel(robots, beads, near)
     touch = np.zeros((n_worlds, n), dtype=bool)
     _touch_kernel(robots, present, near, TOUCH_DISTANCE_UM, touch)
-    return obs.astype(np.float32), touch
+    return obs, touch
