@@ -21,7 +21,6 @@ from swarm_rl import keys as K
 from swarm_rl.envs.model import SimModel
 from swarm_rl.envs.physics import N_ACTIONS, PhysicsParams, step
 from swarm_rl.envs.sensing import observe, rod_distance
-from swarm_rl.envs.noise import draw_keys
 from swarm_rl.envs.tasks import CONFIGS, DEFAULT_FR_ROD, TASKS, Task, make_task, team_slices, wrap_angle
 
 __all__ = ["SwarmEnv", "make_env", "PHYSICS_PRESETS"]
@@ -78,9 +77,12 @@ class SwarmEnv(EnvBase):
     here; 0 at reset and for noiseless steps).
 
     ``env.reset(td, set_state=True)`` with ``("state", "robots")`` and ``("state", "rods")``
-    (optionally ``target``, ``obstacles``, ``sense`` and the group's ``present``) starts the
-    marked envs (all, or those flagged by ``"_reset"``) exactly there. Each env has its own
-    ``numpy.random.Generator`` (start configurations and noise keys), spawned from the seed.
+    (optionally ``target``, ``obstacles``, ``sense``, and on the bare env the group's
+    ``present``) starts the marked envs (all, or those flagged by ``"_reset"``) exactly there;
+    a plain ``env.reset(td)`` does the same with TorchRL's FutureWarning, collectors' automatic
+    resets never do. ``step`` ignores the state in its input: the env keeps its own. Each env
+    has its own ``numpy.random.Generator`` (start configurations and noise keys), spawned from
+    the seed, so a partial reset leaves the other envs' streams alone.
     """
 
     _supports_set_state = True
@@ -145,6 +147,10 @@ class SwarmEnv(EnvBase):
         if self.task.terminates:
             obs[K.SUCCESS] = Categorical(2, (b, 1), dtype=torch.bool)
         self.observation_spec = Composite(obs, shape=(b,))
+        # The physical state is also TorchRL "state" (like PendulumEnv's): reset(td, set_state=True)
+        # honours it, and TransformedEnv passes it through to _reset. step() ignores it: the env
+        # keeps its own copy (and its generators), so a step always continues the env's world.
+        self.state_spec = Composite({K.STATE: obs[K.STATE].clone()}, shape=(b,))
         self.action_spec = Composite(act, shape=(b,))
         self.reward_spec = Composite(rew, shape=(b,))
         flag = Categorical(2, (b, 1), dtype=torch.bool)
@@ -251,8 +257,8 @@ class SwarmEnv(EnvBase):
         applied = np.where(self._present, actions, 0)
         overridden &= self._present
         keys = None
-        if self.config.noise:  # one key per env from that env's own generator
-            keys = np.concatenate([draw_keys(rng, 1) for rng in self._rngs])
+        if self.config.noise:  # one 64-bit key per env from that env's own generator
+            keys = np.array([self._draw_key(rng) for rng in self._rngs], dtype=np.uint64)
         robots, rods = step(self._robots, self._rods, applied, self.params, None, self._present,
                             self._obstacles, noise_keys=keys)
         perf = self.task.performance(self._rods, rods, target=self._target, sense=self._sense)
@@ -265,6 +271,14 @@ class SwarmEnv(EnvBase):
             success = np.zeros((self.num_envs, 1), dtype=bool)
         truncated = (self._steps >= self.config.max_steps)[:, None] & ~success
         return self._output(perf, applied, overridden, success, success, truncated)
+
+    @staticmethod
+    def _draw_key(rng: np.random.Generator) -> int:
+        """A nonzero 64-bit noise key (0 marks a noiseless step in ``noise_key``)."""
+        key = 0
+        while key == 0:
+            key = rng.bit_generator.random_raw()
+        return key
 
     def _arena_override(self, actions: np.ndarray):
         """Lab arena: robots within the margin of the field's edge (or outside) turn towards the
@@ -330,13 +344,6 @@ class SwarmEnv(EnvBase):
         if self._sense is not None:
             state[K.SENSE[1]] = torch.from_numpy(self._sense.astype(np.float32))
         return TensorDict(state, batch_size=self.batch_size)
-
-    # ------------------------------------------------------------------ state checks
-    def _input_td_has_state(self, tensordict: TensorDictBase | None) -> bool:
-        """The physical state lives in the observation spec; a reset td carrying it counts as
-        carrying state for TorchRL's ``set_state`` logic (so ``reset(td)`` honours it, with
-        TorchRL's FutureWarning; pass ``set_state=True`` to be explicit)."""
-        return tensordict is not None and K.ROBOTS in tensordict.keys(True)
 
     # ------------------------------------------------------------------ rendering
     def render(self, index: int = 0, **kwargs) -> np.ndarray:

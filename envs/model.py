@@ -63,15 +63,34 @@ class SimModel:
 
         present (W, N) bool: absent robots are left out of the physics. obstacles (K, 2) or
         (W, K, 2). noise_keys (W,) uint64 or their int64 view (the env's ``("state",
-        "noise_key")``): replay those steps' noise exactly; None: noiseless.
+        "noise_key")``): replay those steps' noise exactly, where a key of 0 marks a noiseless
+        step (the env writes 0 for noiseless envs); None: all noiseless.
         """
-        if noise_keys is not None:
-            noise_keys = np.asarray(noise_keys)
-            if noise_keys.dtype == np.int64:
-                noise_keys = noise_keys.view(np.uint64)
-        robots_after, rods_after = step(robots, rods, actions, self.params, None, present,
-                                        obstacles, noise_keys=noise_keys)
+        if noise_keys is None:
+            robots_after, rods_after = step(robots, rods, actions, self.params, None, present, obstacles)
+        else:
+            robots_after, rods_after = self._replay(robots, rods, actions, present, obstacles, noise_keys)
         return (robots_after, rods_after) if return_robots else rods_after
+
+    def _replay(self, robots, rods, actions, present, obstacles, noise_keys):
+        keys = np.asarray(noise_keys)
+        if keys.dtype == np.int64:
+            keys = keys.view(np.uint64)
+        quiet = keys == 0
+        if not quiet.any():
+            return step(robots, rods, actions, self.params, None, present, obstacles, noise_keys=keys)
+        if quiet.all():
+            return step(robots, rods, actions, self.params, None, present, obstacles)
+        # mixed: noisy and noiseless worlds in two calls (the engine's noise switch is per call)
+        robots, rods, actions = np.asarray(robots), np.asarray(rods), np.asarray(actions)
+        robots_after, rods_after = np.empty(robots.shape), np.empty(rods.shape)
+        obst = None if obstacles is None else np.asarray(obstacles)
+        for sub, sub_keys in ((np.flatnonzero(~quiet), keys[~quiet]), (np.flatnonzero(quiet), None)):
+            sub_obst = obst[sub] if obst is not None and obst.ndim == 3 else obst
+            sub_present = None if present is None else np.asarray(present)[sub]
+            robots_after[sub], rods_after[sub] = step(robots[sub], rods[sub], actions[sub], self.params,
+                                                      None, sub_present, sub_obst, noise_keys=sub_keys)
+        return robots_after, rods_after
 
     def performance(self, rods_before, rods_after, *, target=None, sense=None) -> np.ndarray:
         """Performance of the step per rod, as the env computes it (MODEL.md §4.1): -> (W, R).
