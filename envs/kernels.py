@@ -28,9 +28,12 @@ _OBS_CAP = 64  # obstacle points near one robot before falling back to all obsta
 _BRUTE_N = 64  # below this many robots, lists are built by an all-pairs scan
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _kernel(r2, sigma2, eps12, fmax):
-    """Scalar g(r^2) of the truncated repulsive LJ kernel and whether the cap bound."""
+    """Scalar g(r^2) of the truncated repulsive LJ kernel and whether the cap bound.
+    Coincident points (r = 0) have no direction: no force, counted as capped."""
+    if r2 <= 0.0:
+        return 0.0, 1
     inv = 1.0 / r2
     s2 = sigma2 * inv
     s6 = s2 * s2 * s2
@@ -40,7 +43,7 @@ def _kernel(r2, sigma2, eps12, fmax):
     return g, 0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rotate(cth, sth, i, dth):
     """Turn the cached heading vector of robot i by dth (avoids two trig calls per substep).
 
@@ -60,7 +63,7 @@ def _rotate(cth, sth, i, dth):
     sth[i] = s * cd + c * sd
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _insertion_sort(a, lo, hi):
     for k in range(lo + 1, hi):
         v = a[k]
@@ -71,7 +74,7 @@ def _insertion_sort(a, lo, hi):
         a[m + 1] = v
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx):
     """Verlet lists within sqrt(rc2): robot pairs (j > i, ascending) and robot-obstacle pairs.
 
@@ -160,7 +163,7 @@ def _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx):
     return over_r, over_o
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _bead_range(t, half, d, m):
     """Index range [lo, hi] of the beads within `half` of axial coordinate t. A bead lost to
     rounding at the very edge would sit at r = sigma_c, where the kernel is zero."""
@@ -174,7 +177,7 @@ def _bead_range(t, half, d, m):
     return lo, hi
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0, phi):
     """Exact fixed point of the authors' friction iteration (MODEL.md §2.3 step 8).
 
@@ -221,7 +224,7 @@ def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0, phi):
     return u
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, check_every):
     """Advance one world in place by one action. pos (N, 3), rod (R, 3). Returns capped count."""
     n = pos.shape[0]
@@ -545,7 +548,7 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
     return capped
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, error_model="numpy", parallel=True)
 def simulate(robots, rods, actions, present, obstacles, keys, noisy, prm, n_sub, n_beads,
              check_every, capped):
     """Advance W worlds in place: robots (W, N, 3), rods (W, R, 3), obstacles (W, K, 2)."""
@@ -554,7 +557,7 @@ def simulate(robots, rods, actions, present, obstacles, keys, noisy, prm, n_sub,
                                     keys[w], noisy, prm, n_sub, n_beads, check_every)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def simulate_serial(robots, rods, actions, present, obstacles, keys, noisy, prm, n_sub, n_beads,
                     check_every, capped):
     """:func:`simulate` on the calling thread (no thread-pool dispatch: for one or few worlds)."""
