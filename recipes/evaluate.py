@@ -1,0 +1,102 @@
+"""Evaluate a trained run: N episodes, optionally at another swarm size, with malfunctioning
+robots or on another physics preset; writes the metrics as JSON and CSV.
+
+    python recipes/evaluate.py runs/rotation/counterfactual-ippo-n30-seed0
+    python recipes/evaluate.py RUN --n-agents 9 --malfunction 0.2 --physics experiment
+
+Wiring only: ``swarm_rl.load_run`` + ``swarm_rl.envs.make_env`` + ``swarm_rl.evaluation``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+_DEFAULT_STEPS = {"rotation": 1000, "transport": 3000}
+"""The paper's evaluation episode lengths."""
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Evaluate the policy of a training run."""
+
+    checkpoint: Annotated[Path, tyro.conf.Positional]
+    """Run directory (or its checkpoint.pt)."""
+    episodes: int = 10
+    """Episodes to run (the paper: 10 for rotation, 100 for transport)."""
+    max_steps: int | None = None
+    """Maximum actions per episode; None = the paper's 1000 (rotation) or 3000 (transport)."""
+    n_agents: int | None = None
+    """Swarm size; None = the size it was trained with."""
+    physics: Literal["reference", "experiment"] | None = None
+    """Physics preset; None = the one it was trained with."""
+    malfunction: float = 0.0
+    """Fraction of robots whose action is replaced by a uniformly random one, anew every step
+    (the paper's Fig. 6A)."""
+    success: Literal["mean", "every"] | None = None
+    """Transport success criterion; None = the one it was trained with."""
+    num_envs: int = 5
+    """Envs simulated together."""
+    seed: int = 0
+    """Seed of the evaluation envs and of the malfunctions."""
+    deterministic: bool = False
+    """Take the most likely action instead of sampling (the authors sampled)."""
+    out: Path | None = None
+    """Output stem (writes <out>.json and <out>.csv); None = <run dir>/eval-<settings>."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.malfunction <= 1.0:
+            raise ValueError(f"malfunction must be in [0, 1], got {self.malfunction}")
+        for name in ("episodes", "num_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def main(args: list[str] | None = None) -> dict:
+    """Parse the CLI, evaluate, write <out>.json / <out>.csv; returns the summary."""
+    cfg = tyro.cli(EvaluateConfig, args=args, prog="evaluate.py")
+    from torchrl.envs import TransformedEnv
+
+    from swarm_rl import load_run
+    from swarm_rl.envs import make_env
+    from swarm_rl.envs.transforms import MalfunctionTransform
+    from swarm_rl.evaluation import evaluate_to_files, format_summary
+
+    policy, trained = load_run(cfg.checkpoint)
+    options = dict(trained)
+    task = options.pop("task")
+    max_steps = cfg.max_steps or _DEFAULT_STEPS.get(task, 1000)
+    options["max_steps"] = max_steps
+    for name in ("n_agents", "physics", "success"):
+        if getattr(cfg, name) is not None:
+            options[name] = getattr(cfg, name)
+    env = make_env(task, **options, num_envs=min(cfg.num_envs, cfg.episodes), seed=cfg.seed)
+    if cfg.malfunction > 0:
+        env = TransformedEnv(env, MalfunctionTransform(cfg.malfunction, seed=cfg.seed))
+    run_dir = cfg.checkpoint if cfg.checkpoint.is_dir() else cfg.checkpoint.parent
+    tag = f"n{options['n_agents']}-{options.get('physics', 'reference')}-p{cfg.malfunction:g}"
+    if "success" in options:
+        tag += f"-{options['success']}"
+    out = cfg.out or run_dir / f"eval-{tag}"
+    info = {"checkpoint": str(cfg.checkpoint), "task": task, "env_options": options,
+            "malfunction": cfg.malfunction, "deterministic": cfg.deterministic, "seed": cfg.seed}
+    summary = evaluate_to_files(policy, env, out, episodes=cfg.episodes, max_steps=max_steps,
+                                deterministic=cfg.deterministic, info=info)
+    names = ("success", "time_to_success", "length") if task == "transport" else ()
+    print(f"{out}.json: {cfg.episodes} episodes of <= {max_steps} actions: "
+          + format_summary(summary, (*names, "abs_omega", "rod_distance", "torque",
+                                     "touch_fraction", "performance")))
+    return summary
+
+
+if __name__ == "__main__":
+    from swarm_rl.checkpoint import CheckpointError
+
+    try:
+        main()
+    except CheckpointError as e:
+        sys.exit(f"error: {e}")

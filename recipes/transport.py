@@ -1,0 +1,128 @@
+"""Train a swarm to transport the rod onto a target segment (MODEL.md §4.1 mode 7), then
+evaluate it.
+
+    python recipes/transport.py quick                    # a few minutes on 2 cores
+    python recipes/transport.py default                  # the learning target's setup
+    python recipes/transport.py paper                    # the authors' settings
+    python recipes/transport.py quick --help             # every setting
+
+Writes TensorBoard logs, config.json, checkpoint.pt and eval.json/eval.csv into the run
+directory (``tensorboard --logdir runs``). Wiring only: the algorithm is ``swarm_rl.training``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from swarm_rl.training import PPOConfig, TrainConfig
+
+
+@dataclass(frozen=True)
+class TransportRecipeConfig:
+    """Transport task: the target segment lies 50 um away in a random direction and orientation;
+    episodes end on success."""
+
+    reward: Literal["counterfactual", "team", "torque"] = "counterfactual"
+    """Reward scheme: counterfactual credit (the paper's), the team reward, or the hand-made torque reward."""
+    n_agents: int = 30
+    """Swarm size N."""
+    physics: Literal["reference", "experiment"] = "reference"
+    """Physics preset: the authors' model, or the lab-calibrated one."""
+    episode_length: int = 1000
+    """Maximum actions per training episode (the paper's training episodes: Poisson(1000))."""
+    success: Literal["mean", "every"] = "mean"
+    """Success criterion: mean segment distance < 8 um (the paper's text) or every segment
+    < 6 um (the authors' code)."""
+    credit_scale: float = 10.0
+    """Counterfactual credit prefactor (the authors' CR_prefact)."""
+    run_dir: Path | None = None
+    """Run directory; None = runs/transport/<reward>-<algorithm>-n<N>-seed<seed>."""
+    resume: bool = False
+    """Continue the run in run_dir from its checkpoint (counters, optimisers, RNG)."""
+    final_eval_episodes: int = 100
+    """Evaluation after training: episodes (the paper: 100), written to eval.json / eval.csv."""
+    final_eval_steps: int = 3000
+    """Evaluation after training: maximum actions per episode (the paper: 3000)."""
+    final_eval_envs: int = 10
+    """Evaluation after training: envs simulated together."""
+    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
+    """Training loop, PPO, networks, collection, logging (flags without a prefix)."""
+
+    def __post_init__(self) -> None:
+        for name in ("n_agents", "episode_length", "final_eval_episodes", "final_eval_steps",
+                     "final_eval_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+_PPO = PPOConfig(gamma=0.995)  # longer episodes than rotation's
+PRESETS = {
+    "quick": ("A few minutes on 2 cores: 20 robots, short episodes; shows the rod approaching "
+              "the target (rollout/performance), not yet a high success rate.",
+              TransportRecipeConfig(n_agents=20, episode_length=300, final_eval_episodes=4,
+                              final_eval_steps=600, final_eval_envs=4,
+                              train=TrainConfig(num_envs=4, steps_per_batch=15, total_steps=14_400,
+                                                checkpoint_every=20, histogram_every=10,
+                                                render_every=40, key_metric="performance",
+                                                ppo=_PPO))),
+    "default": ("The learning target's setup: 30 robots, tuned PPO, 200 episodes of up to 1000 "
+                "actions.",
+                TransportRecipeConfig(train=TrainConfig(num_envs=4, steps_per_batch=15,
+                                                  total_steps=200_000, checkpoint_every=20,
+                                                  histogram_every=20, render_every=100,
+                                                  key_metric="success_rate", ppo=_PPO))),
+    "paper": ("The authors' settings: 30 robots, one env, updates every 60 actions, their PPO, "
+              "200 training episodes of about 1000 actions.",
+              TransportRecipeConfig(train=TrainConfig(num_envs=1, steps_per_batch=60,
+                                                total_steps=200_000, checkpoint_every=20,
+                                                histogram_every=20, render_every=100,
+                                                key_metric="success_rate", ppo=PPOConfig.paper()))),
+}
+
+
+def main(args: list[str] | None = None) -> dict:
+    """Parse the CLI (a preset name, then overrides), train, evaluate; returns the eval summary."""
+    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="transport.py")
+    from swarm_rl.envs import make_env  # imported after parsing, so --help stays fast
+    from swarm_rl.evaluation import evaluate_to_files, format_summary
+    from swarm_rl.training import RewardFactory, train
+
+    tag = f"{cfg.reward}-{cfg.train.algorithm}-n{cfg.n_agents}-seed{cfg.train.seed}"
+    run_dir = cfg.run_dir or Path("runs") / "transport" / tag
+    env_options = {"n_agents": cfg.n_agents, "physics": cfg.physics, "max_steps": cfg.episode_length,
+                   "success": cfg.success}
+    credit = {"scale": cfg.credit_scale} if cfg.reward == "counterfactual" else {}
+    train_cfg = dataclasses.replace(cfg.train, ppo=cfg.train.ppo.resolve("transport", cfg.reward))
+    result = train(train_cfg, functools.partial(make_env, "transport", **env_options),
+                   run_dir=run_dir, task="transport", env_options=env_options,
+                   transform_factory=RewardFactory(cfg.reward, credit), resume=cfg.resume,
+                   recipe_config=cfg)
+    eval_env = make_env("transport", **{**env_options, "max_steps": cfg.final_eval_steps},
+                        num_envs=min(cfg.final_eval_envs, cfg.final_eval_episodes), seed=cfg.train.seed + 1)
+    from swarm_rl.run import load_run
+
+    summary = evaluate_to_files(load_run(run_dir).policy, eval_env, run_dir / "eval",
+                                episodes=cfg.final_eval_episodes, max_steps=cfg.final_eval_steps,
+                                info={"checkpoint": str(result.checkpoint), "counters": result.counters})
+    print(f"{run_dir}: {result.counters['frames']} frames, {result.counters['episodes']} episodes; "
+          f"eval over {cfg.final_eval_episodes} x {cfg.final_eval_steps} actions: "
+          + format_summary(summary, ("success", "time_to_success", "length", "rod_distance",
+                                     "touch_fraction")))
+    return summary
+
+
+if __name__ == "__main__":
+    from swarm_rl.checkpoint import CheckpointError
+    from swarm_rl.training import NonFiniteError
+
+    try:
+        main()
+    except (NonFiniteError, CheckpointError, FileExistsError) as e:
+        sys.exit(f"error: {e}")

@@ -1,0 +1,153 @@
+"""Evaluation episodes of a trained policy: per-episode task metrics, optional rendered frames.
+
+Used by the training loop (``eval/`` scalars) and by ``recipes/evaluate.py``. The env is any
+batched env with the swarm key contract; it is stepped with ``step_and_maybe_reset`` and only
+each env's first episode of a round is counted, so transport episodes of unequal length are
+handled without padding. B = envs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from swarm_rl import keys as K
+from swarm_rl.monitoring import transition_metrics
+
+STEP_METRICS = ("abs_omega", "rod_distance", "rod_centre_distance", "torque", "performance",
+                "touch_fraction", "reward", "team_reward")
+"""Per-step metrics averaged over each episode (those the env provides)."""
+
+
+@dataclass
+class EvalResult:
+    """Per-episode metrics (one dict per episode) and frames of the first env's first episode."""
+
+    episodes: list[dict[str, float]]
+    frames: list[np.ndarray] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        """Mean of every per-episode metric over the episodes (NaNs, e.g. the time to success of
+        a failed episode, are left out), plus ``episodes``."""
+        out: dict[str, float] = {"episodes": float(len(self.episodes))}
+        names = sorted({k for e in self.episodes for k in e})
+        for name in names:
+            vals = [e[name] for e in self.episodes if name in e and math.isfinite(e[name])]
+            out[name] = float(np.mean(vals)) if vals else float("nan")
+        return out
+
+
+def evaluate(
+    policy,
+    env: EnvBase,
+    *,
+    episodes: int,
+    max_steps: int,
+    deterministic: bool = False,
+    render_frames: int = 0,
+    render_stride: int = 10,
+) -> EvalResult:
+    """Run ``episodes`` episodes of at most ``max_steps`` actions each on the batched ``env``.
+
+    Actions are sampled from the policy, as the authors did in evaluation, unless
+    ``deterministic``. Each episode reports the means over its steps of ``STEP_METRICS``, its
+    ``length``, ``return`` (sum of the mean robot reward) and, where the env writes ``"success"``,
+    ``success`` (0/1) and ``time_to_success`` (NaN if it failed).
+    """
+    if episodes <= 0 or max_steps <= 0:
+        raise ValueError(f"episodes and max_steps must be positive, got {episodes}, {max_steps}")
+    results: list[dict[str, float]] = []
+    frames: list[np.ndarray] = []
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with torch.no_grad(), set_exploration_type(mode):
+        while len(results) < episodes:
+            want = min(episodes - len(results), env.batch_size.numel())
+            results += _one_round(policy, env, max_steps, want,
+                                  frames if (render_frames and not frames) else None,
+                                  render_frames, render_stride)
+    return EvalResult(results, frames)
+
+
+def _one_round(policy, env, max_steps, want, frames, render_frames, render_stride):
+    td = env.reset()
+    B = env.batch_size.numel()
+    active = torch.ones(B, dtype=torch.bool)
+    sums: dict[str, torch.Tensor] = {}
+    ret = torch.zeros(B, dtype=torch.float64)
+    length = torch.zeros(B, dtype=torch.int64)
+    success = torch.zeros(B, dtype=torch.bool)
+    has_success = False
+    for t in range(max_steps):
+        td = policy(td)
+        trans, td = env.step_and_maybe_reset(td)
+        trans = trans.reshape(B)
+        metrics = transition_metrics(trans)
+        for name in STEP_METRICS:
+            if name in metrics:
+                sums.setdefault(name, torch.zeros(B, dtype=torch.float64))
+                sums[name] += torch.where(active, metrics[name], 0.0)
+        if "reward" in metrics:
+            ret += torch.where(active, metrics["reward"], 0.0)
+        length += active.long()
+        if frames is not None and len(frames) < render_frames and active[0] and t % render_stride == 0:
+            frames.append(np.asarray(env.render()))
+        succ = trans.get(("next", K.SUCCESS), None)
+        if succ is not None:
+            has_success = True
+            success |= succ.reshape(B) & active
+        active &= ~trans.get(("next", "done")).reshape(B)
+        if not active[:want].any():
+            break
+    out = []
+    for b in range(want):
+        ep = {name: float(s[b] / max(int(length[b]), 1)) for name, s in sums.items()}
+        ep["length"] = float(length[b])
+        ep["return"] = float(ret[b])
+        if has_success:
+            ep["success"] = float(success[b])
+            ep["time_to_success"] = float(length[b]) if success[b] else float("nan")
+        out.append(ep)
+    return out
+
+
+def write_metrics(result: EvalResult, json_path, csv_path, *, info: dict | None = None) -> None:
+    """Write the summary and the per-episode rows as JSON, and the per-episode rows as CSV."""
+    import csv
+    import json
+
+    payload = {"info": info or {}, "summary": result.summary(), "episodes": result.episodes}
+    with open(json_path, "w") as f:
+        json.dump(payload, f, indent=2, default=float)
+    names: Sequence[str] = sorted({k for e in result.episodes for k in e})
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["episode", *names])
+        writer.writeheader()
+        for i, ep in enumerate(result.episodes):
+            writer.writerow({"episode": i, **ep})
+
+
+def evaluate_to_files(policy, env: EnvBase, out_stem, *, episodes: int, max_steps: int,
+                      deterministic: bool = False, info: dict | None = None) -> dict[str, float]:
+    """:func:`evaluate`, then :func:`write_metrics` to ``<out_stem>.json`` and ``.csv``;
+    returns the summary."""
+    from pathlib import Path
+
+    result = evaluate(policy, env, episodes=episodes, max_steps=max_steps,
+                      deterministic=deterministic)
+    out_stem = Path(out_stem)
+    out_stem.parent.mkdir(parents=True, exist_ok=True)
+    # not with_suffix: a stem such as "eval-p0.2" has no suffix to replace
+    write_metrics(result, f"{out_stem}.json", f"{out_stem}.csv", info=info)
+    return result.summary()
+
+
+def format_summary(summary: dict[str, float], names: Sequence[str]) -> str:
+    """One line of the named summary metrics that exist, e.g. for the console."""
+    return ", ".join(f"{n}={summary[n]:.4g}" for n in names if n in summary)

@@ -1,0 +1,190 @@
+"""Task metrics read from the TensorDict, and their TensorBoard logging.
+
+The training loop and the evaluator call :func:`transition_metrics` on collected transitions
+(root = pre-step, ``"next"`` = post-step, batch [*]) and :class:`EpisodeTracker` on batches
+[B, T]; :class:`RunLogger` writes them to TensorBoard through TorchRL's ``TensorboardLogger``
+under ``rollout/``, ``train/`` and ``eval/``. Only ``swarm_rl.keys`` entries are read, and each
+metric is skipped when the env does not write what it needs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from swarm_rl import keys as K
+
+_NEXT = "next"
+
+
+def _get(td: TensorDictBase, key):
+    return td.get(key, None)
+
+
+def _wrap_half_pi(angle: torch.Tensor) -> torch.Tensor:
+    """Wrap to [-pi/2, pi/2): a rod is symmetric under phi -> phi + pi, and one action turns it
+    far less than pi/2, so this undoes any wrap the env applies to phi."""
+    return torch.remainder(angle + math.pi / 2, math.pi) - math.pi / 2
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim=-1) -> torch.Tensor:
+    if mask is None:
+        return x.mean(dim)
+    m = mask.to(x.dtype)
+    return (x * m).sum(dim) / m.sum(dim).clamp_min(1.0)
+
+
+def transition_metrics(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Per-transition swarm metrics, each of the TensorDict's batch shape [*] (float64).
+
+    - ``abs_omega``: rod |dphi| per action, rad (mean over rods);
+    - ``rod_distance``: mean robot-rod distance over present robots, um (the env's
+      ``("agents", "rod_distance")``; else the distance to the nearest rod centre,
+      ``rod_centre_distance``);
+    - ``torque``: the paper's geometric torque |sum_i r_i x u_i| (eq. 1) about rod 0, um;
+    - ``performance``: the env's task performance of the step (mean over rods; MODEL.md §4.1);
+    - ``touch_fraction``: fraction of present robots touching a rod;
+    - ``reward``, ``team_reward``: mean per-robot reward and the env's own team reward.
+    """
+    out: dict[str, torch.Tensor] = {}
+    nxt = td.get(_NEXT)
+    rods0, rods1 = _get(td, K.RODS), _get(nxt, K.RODS)
+    present = _get(nxt, (K.AGENTS, K.PRESENT))
+    if rods0 is not None and rods1 is not None:
+        out["abs_omega"] = _wrap_half_pi(rods1[..., 2] - rods0[..., 2]).abs().double().mean(-1)
+    robots = _get(nxt, K.ROBOTS)
+    dist = _get(nxt, (K.AGENTS, K.ROD_DISTANCE))
+    if dist is not None:
+        out["rod_distance"] = _masked_mean(dist.double(), present)
+    elif robots is not None and rods1 is not None:
+        d = (robots[..., None, :2] - rods1[..., None, :, :2]).norm(dim=-1).amin(-1)  # [*, N]
+        out["rod_centre_distance"] = _masked_mean(d.double(), present)
+    if robots is not None and rods1 is not None:
+        r = robots[..., :2] - rods1[..., :1, :2]  # [*, N, 2] relative to rod 0's centre
+        u = torch.stack([robots[..., 2].cos(), robots[..., 2].sin()], -1)
+        cross = r[..., 0] * u[..., 1] - r[..., 1] * u[..., 0]
+        if present is not None:
+            cross = cross * present.to(cross.dtype)
+        out["torque"] = cross.sum(-1).abs().double()
+    perf = _get(nxt, K.PERFORMANCE)
+    if perf is not None:
+        out["performance"] = perf.double().mean(-1)
+    touch = _get(nxt, (K.AGENTS, K.TOUCH))
+    if touch is not None:
+        out["touch_fraction"] = _masked_mean(touch.double(), present)
+    for name, key in (("reward", K.REWARD), ("team_reward", K.TEAM_REWARD)):
+        value = _get(nxt, (K.AGENTS, key))
+        if value is not None:
+            out[name] = _masked_mean(value.squeeze(-1).double(), present)
+    return out
+
+
+def positions_along_rod(td: TensorDictBase) -> torch.Tensor | None:
+    """Signed positions (um) along rod 0's axis of the robots touching it (all present robots if
+    the env writes no touch flags), post-step; a flat tensor for the paper's Fig. 4E histogram."""
+    nxt = td.get(_NEXT)
+    robots, rods = _get(nxt, K.ROBOTS), _get(nxt, K.RODS)
+    if robots is None or rods is None:
+        return None
+    axis = torch.stack([rods[..., 0, 2].cos(), rods[..., 0, 2].sin()], -1)  # [*, 2]
+    s = ((robots[..., :2] - rods[..., None, 0, :2]) * axis[..., None, :]).sum(-1)  # [*, N]
+    mask = _get(nxt, (K.AGENTS, K.TOUCH))
+    if mask is None:
+        mask = _get(nxt, (K.AGENTS, K.PRESENT))
+    return (s if mask is None else s[mask]).reshape(-1).float()
+
+
+def credit_statistics(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Means of the credit transform's statistics under ``("next", "credit")``, if any."""
+    credit = _get(td.get(_NEXT), K.CREDIT)
+    if credit is None:
+        return {}
+    return {f"credit/{'/'.join(k) if isinstance(k, tuple) else k}": v.double().mean()
+            for k, v in credit.items(include_nested=True, leaves_only=True)
+            if not v.dtype.is_complex}
+
+
+class EpisodeTracker:
+    """Accumulates per-env episode return, length and success across batches [B, T].
+
+    Episodes span batches (the collector keeps envs running across updates), so the running sums
+    live here. ``update(batch)`` returns the episodes that finished in the batch.
+    """
+
+    def __init__(self) -> None:
+        self._ret: torch.Tensor | None = None
+        self._len: torch.Tensor | None = None
+
+    def update(self, batch: TensorDictBase) -> dict[str, list[float]]:
+        nxt = batch.get(_NEXT)
+        reward = nxt.get((K.AGENTS, K.REWARD)).squeeze(-1).double()  # [B, T, N]
+        present = _get(nxt, (K.AGENTS, K.PRESENT))
+        reward = _masked_mean(reward, present)  # [B, T]
+        done = nxt.get("done").reshape(reward.shape)
+        success = _get(nxt, K.SUCCESS)
+        B, T = reward.shape
+        if self._ret is None or self._ret.shape[0] != B:
+            self._ret = torch.zeros(B, dtype=torch.float64)
+            self._len = torch.zeros(B, dtype=torch.int64)
+        finished: dict[str, list[float]] = {"return": [], "length": [], "success": []}
+        for t in range(T):
+            self._ret += reward[:, t]
+            self._len += 1
+            ended = done[:, t]
+            if ended.any():
+                finished["return"] += self._ret[ended].tolist()
+                finished["length"] += self._len[ended].double().tolist()
+                if success is not None:
+                    finished["success"] += success[:, t].reshape(B)[ended].double().tolist()
+                self._ret[ended] = 0.0
+                self._len[ended] = 0
+        return finished
+
+
+class RunLogger:
+    """TensorBoard writer of one run: namespaced scalars, histograms and rendered frames."""
+
+    def __init__(self, log_dir: str | Path, exp_name: str = "tb", *, purge_step: int | None = None) -> None:
+        """``purge_step``: on resume, the frame count of the checkpoint; events a killed run logged
+        after it are dropped, so curves do not double back."""
+        from torch.utils.tensorboard import SummaryWriter
+        from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+        self._logger = TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir))
+        if purge_step:
+            self._logger.experiment.close()
+            self._logger.experiment = SummaryWriter(log_dir=self._logger.log_dir,
+                                                    purge_step=purge_step)
+
+    @property
+    def log_dir(self) -> str:
+        return self._logger.log_dir
+
+    def scalars(self, namespace: str, values: Mapping[str, float], step: int) -> None:
+        for name, value in values.items():
+            value = float(value)
+            if math.isfinite(value):
+                self._logger.log_scalar(f"{namespace}/{name}", value, step=step)
+
+    def histogram(self, name: str, values: torch.Tensor, step: int) -> None:
+        if values is not None and values.numel() > 0:
+            self._logger.log_histogram(name, values, step=step, bins="auto")
+
+    def frames(self, name: str, frames: list[np.ndarray], step: int) -> None:
+        """Rendered RGB frames [H, W, 3] uint8, as one image grid (TensorBoard video needs
+        moviepy, which the project does not depend on)."""
+        if frames:
+            self._logger.experiment.add_images(name, np.stack(frames), global_step=step,
+                                               dataformats="NHWC")
+
+    def text(self, name: str, text: str) -> None:
+        self._logger.experiment.add_text(name, text)
+
+    def close(self) -> None:
+        self._logger.experiment.flush()
+        self._logger.experiment.close()
