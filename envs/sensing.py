@@ -56,7 +56,7 @@ _TAN_PI_8 = math.tan(math.pi / 8.0)
 _BEARING_EPS = 1e-9
 """Bound on |fast bearing - the authors' bearing|, rad: the polynomial's 1.5e-13 plus rounding in
 the rotation and in ``atan2(dy, dx) - theta`` for headings up to ~1e5 rad of winding."""
-_PARALLEL_MIN_PAIRS = 1 << 18
+_PARALLEL_MIN_PAIRS = 1 << 15
 """Observer-object pairs from which :func:`observe` splits the rows over numba threads (about
 5 ms of work at one thread). Smaller calls such as the env's W=32, N=30 (85k pairs, ~1 ms) run
 on the calling thread, where waking the pool, and any other process busy on the cores, would
