@@ -344,6 +344,8 @@ def _jsonable(obj):
         return [_jsonable(v) for v in obj]
     if isinstance(obj, (str, int, float, bool)) or obj is None:
         return obj
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
     return repr(obj)
 
 
