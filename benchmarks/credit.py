@@ -28,6 +28,7 @@ import torch
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import step_mdp
 
+from physics import packed_at_rod  # benchmarks/physics.py: the same packed layout
 from swarm_rl import keys as K
 from swarm_rl.credit import CounterfactualCredit, coarse_params
 from swarm_rl.envs import make_env
@@ -36,20 +37,6 @@ from swarm_rl.envs.model import SimModel
 AUTHORS_MS = {("grid", 30): 39.0, ("packed", 30): 139.0, ("grid", 100): 190.0}
 """The authors' serial CR cost per action step, ms (issue 4; for 100 robots one figure is quoted,
 taken here as the start grid)."""
-
-
-def packed_at_rod(n: int, spacing: float = 6.2) -> np.ndarray:
-    """The n hexagonal-lattice sites nearest to the vertical rod (not overlapping it), facing it."""
-    m = int(math.sqrt(n)) + 30
-    i, j = np.meshgrid(np.arange(-m, m + 1), np.arange(-m, m + 1))
-    x = (i + 0.5 * (j % 2)).ravel() * spacing + 0.5 * spacing
-    y = j.ravel() * spacing * math.sqrt(3) / 2
-    dist = np.hypot(x, np.clip(np.abs(y) - 48.0, 0.0, None))
-    keep = dist > 6.0
-    x, y, dist = x[keep], y[keep], dist[keep]
-    order = np.argsort(dist, kind="stable")[:n]
-    x, y = x[order], y[order]
-    return np.column_stack([x, y, np.where(x < 0, 0.0, math.pi)])  # heading towards the rod
 
 
 def start(env, base, layout: str):
