@@ -20,7 +20,7 @@ from torchrl.envs import EnvBase
 from swarm_rl import keys as K
 from swarm_rl.envs.model import SimModel
 from swarm_rl.envs.physics import N_ACTIONS, PhysicsParams, step
-from swarm_rl.envs.sensing import observe, rod_distance
+from swarm_rl.envs.sensing import observe
 from swarm_rl.envs.tasks import CONFIGS, DEFAULT_FR_ROD, TASKS, Task, make_task, team_slices, wrap_angle
 
 __all__ = ["SwarmEnv", "make_env", "PHYSICS_PRESETS"]
@@ -296,15 +296,15 @@ class SwarmEnv(EnvBase):
                 with_reward: bool = True) -> TensorDictBase:
         """Observe the current state and pack everything into the output TensorDict."""
         team = None if self._team_rod is None else self._team_rod
-        obs, touch = observe(self._robots, self._rods, cones=self.config.cones,
-                             cone_angle=self.config.cone_angle_rad, target=self._target,
-                             obstacles=self._obstacles if self._see_obstacles else None,
-                             present=self._present, team=team, rod_length_um=self.params.rod_length_um,
-                             n_beads=self.params.n_beads)
+        obs, touch, dist = observe(self._robots, self._rods, cones=self.config.cones,
+                                   cone_angle=self.config.cone_angle_rad, target=self._target,
+                                   obstacles=self._obstacles if self._see_obstacles else None,
+                                   present=self._present, team=team,
+                                   rod_length_um=self.params.rod_length_um,
+                                   n_beads=self.params.n_beads, return_distance=True)
         if self._sense_in_obs:  # (B, N, 1): the robot's team sense, last input
             obs = np.concatenate([obs, self._sense[:, self._team_rod, None].astype(np.float32)], -1)
         self._last_touch, self._last_overridden = touch, overridden
-        dist = rod_distance(self._robots, self._rods, self.params.rod_length_um, self.params.n_beads)
         robot_perf = perf if self._team_rod is None else perf[:, self._team_rod]  # (B, 1|N)
         reward = np.broadcast_to(self.config.reward_scale * robot_perf, self._present.shape) * self._present
         reward = torch.from_numpy(reward.astype(np.float32))[..., None]

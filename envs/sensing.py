@@ -424,7 +424,7 @@ def rod_distance(robots, rods, rod_length_um: float = 96.0, n_beads: int = 60) -
 
 def observe(robots, rods, *, cones: int, cone_angle: float, target=None, obstacles=None,
             present=None, team=None, rod_length_um: float = 96.0,
-            n_beads: int = 60) -> tuple[np.ndarray, np.ndarray]:
+            n_beads: int = 60, return_distance: bool = False):
     """Cone observations and touch flags of every robot (MODEL.md §3).
 
     robots (W, N, 3): x_um, y_um, heading theta_rad (CCW from +x, any winding).
@@ -441,7 +441,9 @@ def observe(robots, rods, *, cones: int, cone_angle: float, target=None, obstacl
 
     Returns obs float32 (W, N, blocks * cones), blocks in the order robots, rod, target (if
     given), obstacles (if given); and touch bool (W, N): nearest bead within 8.5 um, propagated
-    through chains of present robots closer than 8.5 um to each other.
+    through chains of present robots closer than 8.5 um to each other. With
+    ``return_distance``, also the (W, N) float64 nearest-bead distance (:func:`rod_distance`,
+    computed once for both).
     """
     spacing = _bead_geometry(rod_length_um, n_beads)
     _check_cones(cones, cone_angle)
@@ -470,4 +472,6 @@ def observe(robots, rods, *, cones: int, cone_angle: float, target=None, obstacl
     _nearest_bead_kernel(robots, beads, near)
     touch = np.zeros((n_worlds, n), dtype=bool)
     _touch_kernel(robots, present, near, TOUCH_DISTANCE_UM, touch)
+    if return_distance:
+        return obs, touch, near
     return obs, touch

@@ -415,3 +415,17 @@ def test_non_finite_present_robot_is_rejected():
     robots[0, 1] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         observe(robots, np.zeros((1, 1, 3)), **ROTATION, present=np.array([[True, True]]))
+
+
+def test_observe_returns_the_rod_distance_it_used_for_touch():
+    from swarm_rl.envs.sensing import observe as _observe, rod_distance as _rod_distance
+
+    rng = np.random.default_rng(3)
+    robots = np.stack([rng.uniform(-30, 30, (2, 12)), rng.uniform(-60, 60, (2, 12)),
+                       rng.uniform(0, 6.3, (2, 12))], -1)
+    rods = np.array([[[0.0, 0.0, np.pi / 2]], [[5.0, -3.0, 0.3]]])
+    obs, touch, dist = _observe(robots, rods, cones=5, cone_angle=np.pi, return_distance=True)
+    obs2, touch2 = _observe(robots, rods, cones=5, cone_angle=np.pi)
+    np.testing.assert_array_equal(obs, obs2)
+    np.testing.assert_array_equal(touch, touch2)
+    np.testing.assert_array_equal(dist, _rod_distance(robots, rods))
