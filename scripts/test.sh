@@ -4,13 +4,7 @@
 #   VENV=/tmp/v bash scripts/test.sh -k physics   # extra args go to pytest
 set -euo pipefail
 cd "$(dirname "$0")/.."
-VENV=${VENV:-.venv}
-PY=${PYTHON:-python3}
-if [ ! -x "$VENV/bin/python" ]; then
-  "$PY" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install -q --upgrade pip
-fi
-VENV=$(cd "$VENV" && pwd)
+. scripts/venv.sh
 "$VENV/bin/python" -m pip install -q -e ".[test]"
 # Layering contracts (STYLE.md): core never imports envs/rigs, envs never imports rigs,
 # the physics engine never imports torch.

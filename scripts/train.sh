@@ -4,12 +4,7 @@
 # summary under runs/rotation/. Extra args go to the recipe, e.g. `--n-agents 30 --seed 1`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-VENV=${VENV:-.venv}
-PY=${PYTHON:-python3}
-if [ ! -x "$VENV/bin/python" ]; then
-  "$PY" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install -q --upgrade pip
-fi
+. scripts/venv.sh
 "$VENV/bin/python" -m pip install -q -e .
 "$VENV/bin/python" recipes/rotation.py quick "$@"
 echo "TensorBoard: $VENV/bin/tensorboard --logdir runs   (then open http://localhost:6006)"
