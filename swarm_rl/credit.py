@@ -211,7 +211,7 @@ def counterfactual_credit(model: ResimModel, config: CreditConfig, *, robots, ro
 
 
 def _credit(perf, p_virtual, p_cand, cand, cand_b, cand_i, team, guard_ratio):
-    """c_i of MODEL.md §4.2 step 5 from P (B, R), P^v (B, R) and the candidates' P^{\i} (C,).
+    r"""c_i of MODEL.md §4.2 step 5 from P (B, R), P^v (B, R) and the candidates' P^{\i} (C,).
 
     Returns credit (B, N), the guard's fallback flags (B, R) and P^{\i} (B, N).
     """
