@@ -177,12 +177,19 @@ class SwarmEnv(EnvBase):
         children = np.random.SeedSequence(seed).spawn(self.num_envs)
         self._rngs = [np.random.default_rng(s) for s in children]
 
-    def sim_model(self) -> SimModel:
-        """The re-simulation model matching this env's physics and scoring."""
+    def sim_model(self, n_substeps: int | None = None) -> SimModel:
+        """The re-simulation model matching this env's physics and scoring; with ``n_substeps``
+        the cheaper model of the same action duration in that many longer substeps (issue 4:
+        50 substeps agree with the exact model to a correlation of 0.99998)."""
         options = {}
         if self.task.name == "transport":
             options = dict(success=self.config.success, success_dist_um=self.config.success_dist_um)
-        return SimModel(self.params, self.task.name, **options)
+        params = self.params
+        if n_substeps is not None:
+            if isinstance(n_substeps, bool) or not isinstance(n_substeps, int) or n_substeps < 1:
+                raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
+            params = params.replace(dt_s=params.action_duration_s / n_substeps, n_substeps=n_substeps)
+        return SimModel(params, self.task.name, **options)
 
     # ------------------------------------------------------------------ reset
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

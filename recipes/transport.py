@@ -42,6 +42,10 @@ class TransportRecipeConfig:
     < 6 um (the authors' code)."""
     credit_scale: float = 10.0
     """Counterfactual credit prefactor (the authors' CR_prefact)."""
+    credit_substeps: int | None = None
+    """Substeps of the counterfactual re-simulation model; None = the exact physics. 50 agrees
+    with the exact credits to a correlation of 0.99998 at a fraction of the cost
+    (benchmarks/credit.py)."""
     run_dir: Path | None = None
     """Run directory; None = runs/transport/<reward>-<algorithm>-n<N>-seed<seed>."""
     resume: bool = False
@@ -102,7 +106,7 @@ def main(args: list[str] | None = None) -> dict:
     train_cfg = dataclasses.replace(cfg.train, ppo=cfg.train.ppo.resolve("transport", cfg.reward))
     result = train(train_cfg, functools.partial(make_env, "transport", **env_options),
                    run_dir=run_dir, task="transport", env_options=env_options,
-                   transform_factory=RewardFactory(cfg.reward, credit), resume=cfg.resume,
+                   transform_factory=RewardFactory(cfg.reward, credit, cfg.credit_substeps), resume=cfg.resume,
                    recipe_config=cfg)
     eval_env = make_env("transport", **{**env_options, "max_steps": cfg.final_eval_steps},
                         num_envs=min(cfg.final_eval_envs, cfg.final_eval_episodes), seed=cfg.train.seed + 1)

@@ -54,15 +54,19 @@ TransformFactory = Callable[[EnvBase], Any]
 class RewardFactory:
     """Picklable ``env -> transform`` for the reward schemes of ``swarm_rl.credit``
     ("counterfactual", "team", "torque"); the counterfactual one re-simulates with
-    ``env.sim_model()``, the model the env itself exposes."""
+    ``env.sim_model()``, the model the env itself exposes (``env.sim_model(resim_substeps)``, the
+    cheaper model in fewer longer substeps, when ``resim_substeps`` is set)."""
 
     scheme: str
     options: Mapping[str, Any] = field(default_factory=dict)
+    resim_substeps: int | None = None
 
     def __call__(self, env: EnvBase):
         from swarm_rl.credit import make_reward
 
-        model = env.sim_model() if self.scheme == "counterfactual" else None
+        model = None
+        if self.scheme == "counterfactual":
+            model = env.sim_model() if self.resim_substeps is None else env.sim_model(self.resim_substeps)
         return make_reward(self.scheme, model=model, **dict(self.options))
 
 
