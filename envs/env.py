@@ -18,6 +18,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from swarm_rl import keys as K
+from swarm_rl.credit import coarse_params
 from swarm_rl.envs.model import SimModel
 from swarm_rl.envs.physics import N_ACTIONS, PhysicsParams, step
 from swarm_rl.envs.sensing import observe
@@ -184,11 +185,7 @@ class SwarmEnv(EnvBase):
         options = {}
         if self.task.name == "transport":
             options = dict(success=self.config.success, success_dist_um=self.config.success_dist_um)
-        params = self.params
-        if n_substeps is not None:
-            if isinstance(n_substeps, bool) or not isinstance(n_substeps, int) or n_substeps < 1:
-                raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
-            params = params.replace(dt_s=params.action_duration_s / n_substeps, n_substeps=n_substeps)
+        params = self.params if n_substeps is None else coarse_params(self.params, n_substeps)
         return SimModel(params, self.task.name, **options)
 
     # ------------------------------------------------------------------ reset
