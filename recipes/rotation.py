@@ -10,8 +10,6 @@ directory (``tensorboard --logdir runs``). Wiring only: the algorithm is ``swarm
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,29 +81,11 @@ def main(args: list[str] | None = None) -> dict:
     """Parse the CLI (a preset name, then overrides), train, evaluate; returns the eval summary."""
     cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="rotation.py")
     from swarm_rl.envs import make_env  # imported after parsing, so --help stays fast
-    from swarm_rl.evaluation import evaluate_to_files, format_summary
-    from swarm_rl.training import RewardFactory, train
+    from swarm_rl.run import train_and_evaluate
 
-    tag = f"{cfg.reward}-{cfg.train.algorithm}-n{cfg.n_agents}-seed{cfg.train.seed}"
-    run_dir = cfg.run_dir or Path("runs") / "rotation" / tag
     env_options = {"n_agents": cfg.n_agents, "physics": cfg.physics, "max_steps": cfg.episode_length}
-    credit = {"scale": cfg.credit_scale} if cfg.reward == "counterfactual" else {}
-    train_cfg = dataclasses.replace(cfg.train, ppo=cfg.train.ppo.resolve("rotation", cfg.reward))
-    result = train(train_cfg, functools.partial(make_env, "rotation", **env_options),
-                   run_dir=run_dir, task="rotation", env_options=env_options,
-                   transform_factory=RewardFactory(cfg.reward, credit, cfg.credit_substeps), resume=cfg.resume,
-                   recipe_config=cfg)
-    eval_env = make_env("rotation", **{**env_options, "max_steps": cfg.final_eval_steps},
-                        num_envs=min(cfg.final_eval_envs, cfg.final_eval_episodes), seed=cfg.train.seed + 1)
-    from swarm_rl.run import load_run
-
-    summary = evaluate_to_files(load_run(run_dir).policy, eval_env, run_dir / "eval",
-                                episodes=cfg.final_eval_episodes, max_steps=cfg.final_eval_steps,
-                                info={"checkpoint": str(result.checkpoint), "counters": result.counters})
-    print(f"{run_dir}: {result.counters['frames']} frames, {result.counters['episodes']} episodes; "
-          f"eval over {cfg.final_eval_episodes} x {cfg.final_eval_steps} actions: "
-          + format_summary(summary, ("abs_omega", "rod_distance", "torque", "touch_fraction")))
-    return summary
+    return train_and_evaluate("rotation", cfg, make_env, env_options,
+                              report=("abs_omega", "rod_distance", "torque", "touch_fraction"))
 
 
 if __name__ == "__main__":

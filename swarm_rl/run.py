@@ -48,3 +48,39 @@ def load_run(path: str | os.PathLike, *, expect: dict[str, Any] | None = None) -
     env_options = {"task": meta["task"], "n_agents": meta["n_agents"],
                    **dict(meta.get("env_options", {}))}
     return LoadedRun(policy, env_options)
+
+
+def train_and_evaluate(task: str, cfg, make_env, env_options: dict[str, Any],
+                       report: tuple[str, ...]) -> dict[str, float]:
+    """A recipe's whole job: train ``task`` with ``cfg`` (a recipe config: ``reward``,
+    ``n_agents``, ``credit_scale``, ``credit_substeps``, ``run_dir``, ``resume``,
+    ``final_eval_*`` and ``train``), then evaluate the final policy into ``run_dir/eval.*``.
+
+    ``make_env(task, **options, num_envs=, seed=)`` is injected by the recipe (the core never
+    imports the env). Prints a one-line summary of the ``report`` metrics; returns the summary.
+    """
+    import dataclasses
+    import functools
+    from pathlib import Path
+
+    from swarm_rl.evaluation import evaluate_to_files, format_summary
+    from swarm_rl.training import RewardFactory, train
+
+    tag = f"{cfg.reward}-{cfg.train.algorithm}-n{cfg.n_agents}-seed{cfg.train.seed}"
+    run_dir = cfg.run_dir or Path("runs") / task / tag
+    credit = {"scale": cfg.credit_scale} if cfg.reward == "counterfactual" else {}
+    train_cfg = dataclasses.replace(cfg.train, ppo=cfg.train.ppo.resolve(task, cfg.reward))
+    result = train(train_cfg, functools.partial(make_env, task, **env_options),
+                   run_dir=run_dir, task=task, env_options=env_options,
+                   transform_factory=RewardFactory(cfg.reward, credit, cfg.credit_substeps),
+                   resume=cfg.resume, recipe_config=cfg)
+    eval_env = make_env(task, **{**env_options, "max_steps": cfg.final_eval_steps},
+                        num_envs=min(cfg.final_eval_envs, cfg.final_eval_episodes),
+                        seed=cfg.train.seed + 1)
+    summary = evaluate_to_files(load_run(run_dir).policy, eval_env, run_dir / "eval",
+                                episodes=cfg.final_eval_episodes, max_steps=cfg.final_eval_steps,
+                                info={"checkpoint": str(result.checkpoint), "counters": result.counters})
+    print(f"{run_dir}: {result.counters['frames']} frames, {result.counters['episodes']} episodes; "
+          f"eval over {cfg.final_eval_episodes} x {cfg.final_eval_steps} actions: "
+          + format_summary(summary, report))
+    return summary
