@@ -53,10 +53,13 @@ def bench(n: int, w: int, layout: str, steps: int, params: PhysicsParams) -> flo
     one = start_grid(n, rng) if layout == "grid" else packed_at_rod(n)
     robots = np.repeat(one[None], w, axis=0)
     rods = np.repeat(np.array([[[0.0, 0.0, math.pi / 2]]]), w, axis=0)
-    step(robots, rods, rng.integers(0, 4, size=(w, n)), params, rng=rng)  # compile / warm up
+    # lockstep=False: these are W independent worlds (identical copies would otherwise be run in
+    # lock-step groups, the counterfactual layout, which benchmarks/credit.py measures)
+    step(robots, rods, rng.integers(0, 4, size=(w, n)), params, rng=rng, lockstep=False)  # warm up
     t0 = time.perf_counter()
     for _ in range(steps):
-        robots, rods = step(robots, rods, rng.integers(0, 4, size=(w, n)), params, rng=rng)
+        robots, rods = step(robots, rods, rng.integers(0, 4, size=(w, n)), params, rng=rng,
+                            lockstep=False)
     return (time.perf_counter() - t0) / (steps * w)
 
 

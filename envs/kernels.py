@@ -20,8 +20,8 @@ from swarm_rl.envs.noise import fill_normals, seed_state
 P_DT, P_ZETA, P_ZPAR, P_ZPERP, P_ZROT = 0, 1, 2, 3, 4
 P_SIGMA, P_FMAX, P_EPS12, P_D, P_MUT, P_MUF = 5, 6, 7, 8, 9, 10
 P_VF, P_VT, P_OMEGA, P_RM, P_RR, P_RRS, P_SV, P_RTURN = 11, 12, 13, 14, 15, 16, 17, 18
-P_STOPD, P_STOPA, P_SKIN = 19, 20, 21
-N_PARAMS = 22
+P_STOPD, P_STOPA, P_SKIN, P_RCAP2 = 19, 20, 21, 22
+N_PARAMS = 23
 
 _NBR_CAP = 48  # Verlet neighbours (j > i) per robot before falling back to all pairs
 _OBS_CAP = 64  # obstacle points near one robot before falling back to all obstacles
@@ -165,11 +165,12 @@ def _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _bead_range(t, half, d, m):
-    """Index range [lo, hi] of the beads within `half` of axial coordinate t. A bead lost to
-    rounding at the very edge would sit at r = sigma_c, where the kernel is zero."""
+    """Index range [lo, hi] of the beads within `half` of axial coordinate t, widened by 1e-6
+    bead spacings so that rounding can never drop one: callers test r^2 < sigma^2, which alone
+    decides a contact (any wider range gives the same result)."""
     c = 0.5 * (m - 1)
-    lo = int(math.ceil((t - half) / d + c))
-    hi = int(math.floor((t + half) / d + c))
+    lo = int(math.ceil((t - half) / d + c - 1e-6))
+    hi = int(math.floor((t + half) / d + c + 1e-6))
     if lo < 0:
         lo = 0
     if hi > m - 1:
@@ -231,6 +232,8 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
     n_rod = rod.shape[0]
     dt = prm[P_DT]
     zeta = prm[P_ZETA]
+    inv_zeta = 1.0 / zeta
+    dt_zeta = dt / zeta  # robot mobility times dt (multiplications: divisions are slow)
     sigma = prm[P_SIGMA]
     sigma2 = sigma * sigma
     fmax = prm[P_FMAX]
@@ -293,6 +296,9 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
     brute_r = False
     brute_o = False
 
+    for r in range(n_rod):  # rod axes, turned with the rods below (no trig per substep)
+        ce[r] = math.cos(rod[r, 2])
+        se[r] = math.sin(rod[r, 2])
     for sub in range(n_sub):
         if rebuild:
             brute_r, brute_o = _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx)
@@ -301,8 +307,6 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                 yb[i] = y[i]
             rebuild = False
         for r in range(n_rod):
-            ce[r] = math.cos(rod[r, 2])
-            se[r] = math.sin(rod[r, 2])
             frx[r] = 0.0
             fry[r] = 0.0
             trq[r] = 0.0
@@ -400,9 +404,8 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                 h2 = h * h
                 lo, hi = _bead_range(t, math.sqrt(sigma2 - h2), d, n_beads)
                 f_par = 0.0  # axial force on the rod from this robot (before mu_t), rod frame
-                f_nrm = 0.0  # normal force on the rod from this robot
-                torque = 0.0
-                g_sum = 0.0
+                g_sum = 0.0  # sum of g: the normal force is -h * g_sum
+                sg_sum = 0.0  # sum of s_j * g: the torque about the rod centre is -h * sg_sum
                 for j in range(lo, hi + 1):
                     sj = (j - c_beads) * d
                     a_j = sj - t
@@ -411,11 +414,12 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                         g, cp = _kernel(r2, sigma2, eps12, fmax)
                         capped += cp
                         f_par += g * a_j
-                        f_nrm -= g * h
-                        torque -= sj * g * h
+                        sg_sum += sj * g
                         g_sum += g
                 if g_sum == 0.0:
                     continue
+                f_nrm = -(h * g_sum)  # normal force on the rod from this robot
+                torque = -(h * sg_sum)
                 fperp[i, r] = g_sum * abs(h)
                 touch_idx[r, n_touch[r]] = i
                 n_touch[r] += 1
@@ -492,7 +496,7 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                 ex, ey = ce[r], se[r]
                 for m in range(nt):
                     i = touch_idx[r, m]
-                    u_rob[m] = (fx[i] * ex + fy[i] * ey) / zeta
+                    u_rob[m] = (fx[i] * ex + fy[i] * ey) * inv_zeta
                     caps[m] = mu_f * fperp[i, r]
                 a_force = frx[r] * ex + fry[r] * ey
                 u_rod_prev[r] = _solve_friction(nt, u_rob, caps, a_force, zeta, prm[P_ZPAR],
@@ -510,8 +514,8 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
         for i in range(n):
             if not pres[i]:
                 continue
-            x[i] += fx[i] / zeta * dt
-            y[i] += fy[i] / zeta * dt
+            x[i] += fx[i] * dt_zeta
+            y[i] += fy[i] * dt_zeta
             dth = om[i] * dt
             if dth != 0.0:
                 th[i] += dth
@@ -529,7 +533,10 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
             fpy = fpar * ey
             rod[r, 0] += dt * (fpx / prm[P_ZPAR] + (frx[r] - fpx) / prm[P_ZPERP])
             rod[r, 1] += dt * (fpy / prm[P_ZPAR] + (fry[r] - fpy) / prm[P_ZPERP])
-            rod[r, 2] += dt * trq[r] / prm[P_ZROT]
+            dphi = dt * trq[r] / prm[P_ZROT]
+            if dphi != 0.0:
+                rod[r, 2] += dphi
+                _rotate(ce, se, r, dphi)
         # the rig's stop rule, at its tracking rate
         if use_stop and (sub + 1) % check_every == 0:
             for i in range(n):

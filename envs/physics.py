@@ -8,12 +8,15 @@ env, counterfactual credit, the rig emulator) calls :func:`step`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from swarm_rl.envs import kernels
+from swarm_rl.envs import lockstep as _lockstep
 from swarm_rl.envs.noise import draw_keys
 
 __all__ = ["PhysicsParams", "StepInfo", "step", "N_ACTIONS"]
@@ -207,6 +210,12 @@ class StepInfo:
 
 
 def _pack_params(p: PhysicsParams) -> np.ndarray:
+    """The kernels' float64 parameter vector of ``p`` (a fresh copy of a per-params cache)."""
+    return _packed_params(p).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _packed_params(p: PhysicsParams) -> np.ndarray:
     prm = np.zeros(kernels.N_PARAMS)
     prm[kernels.P_DT] = p.dt_s
     prm[kernels.P_ZETA] = p.zeta_c
@@ -231,7 +240,56 @@ def _pack_params(p: PhysicsParams) -> np.ndarray:
     prm[kernels.P_STOPD] = p.stop_distance_um
     prm[kernels.P_STOPA] = p.stop_angle_rad
     prm[kernels.P_SKIN] = p.skin_um
+    prm[kernels.P_RCAP2] = _cap_radius2(p)
     return prm
+
+
+def _cap_radius2(p: PhysicsParams) -> float:
+    """A squared distance beyond which the force cap cannot bind (g is decreasing on (0, sigma)):
+    the root of g(r^2) = f_max by bisection, widened by 5%. The lock-step kernel skips its
+    capped-contact bookkeeping for robots that no bead can come this close to."""
+    sigma2 = p.sigma_c_um ** 2
+    eps12 = 12.0 * p.zeta_c
+
+    def g(r2):
+        s6 = (sigma2 / r2) ** 3
+        return eps12 * (s6 * s6 - s6) / r2
+
+    lo, hi = 1e-12 * sigma2, sigma2
+    if g(lo) <= p.force_cap:
+        return 0.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if g(mid) > p.force_cap else (lo, mid)
+    return min(1.05 * hi, sigma2)
+
+
+def _lockstep_groups(robots, rods, obst) -> np.ndarray | None:
+    """Group boundaries (G + 1,) for :func:`lockstep.simulate_groups`: runs of at least MIN_LANES
+    consecutive worlds with identical start states, each cut into near-equal groups of at most
+    MAX_LANES (shorter runs: one world per group); None when there is no such run."""
+    w = robots.shape[0]
+    same = (robots[1:] == robots[:-1]).all(axis=(1, 2)) & (rods[1:] == rods[:-1]).all(axis=(1, 2))
+    if obst.shape[1]:
+        same &= (obst[1:] == obst[:-1]).all(axis=(1, 2))
+    if not same.any():
+        return None
+    run_starts = np.concatenate([[0], np.flatnonzero(~same) + 1, [w]])
+    if (np.diff(run_starts) < _lockstep.MIN_LANES).all():
+        return None
+    lengths = np.diff(run_starts)
+    # groups run in parallel: keep at least as many as there are threads where runs allow it
+    max_lanes = _lockstep.MAX_LANES
+    if (-(-lengths // max_lanes)).sum() < numba.get_num_threads():
+        max_lanes = _lockstep.LANE_BLOCK
+    starts = [0]
+    for a, b in zip(run_starts[:-1], run_starts[1:]):
+        if b - a < _lockstep.MIN_LANES:  # too few to fill the vectors: one world at a time
+            starts.extend(range(a + 1, b + 1))
+            continue
+        n_groups = -(-(b - a) // max_lanes)
+        starts.extend(a + ((b - a) * np.arange(1, n_groups + 1)) // n_groups)
+    return np.asarray(starts, dtype=np.int64)
 
 
 def _as_state(name: str, value, ndim: int, last: int) -> np.ndarray:
@@ -249,7 +307,8 @@ def _as_state(name: str, value, ndim: int, last: int) -> np.ndarray:
 
 
 def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator | None = None,
-         present=None, obstacles=None, *, noise_keys=None, return_info: bool = False):
+         present=None, obstacles=None, *, noise_keys=None, return_info: bool = False,
+         lockstep: bool = True):
     """Advance W independent worlds by one action (``params.n_substeps`` substeps).
 
     Args:
@@ -265,6 +324,10 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
         noise_keys: (W,) uint64 keys of an earlier step (``StepInfo.noise_keys``) to replay its
             noise exactly; overrides ``rng``.
         return_info: also return a :class:`StepInfo`.
+        lockstep: run consecutive worlds that start from the same robots, rods and obstacles
+            (the counterfactual re-simulations of one real step) in lock-step groups of up to
+            ``lockstep.MAX_LANES``, vectorised across worlds (``swarm_rl.envs.lockstep``). The
+            result is bit-for-bit the same either way; False forces one world at a time.
 
     Returns:
         New arrays ``(robots, rods)`` (float64), or ``(robots, rods, info)``. Inputs are never
@@ -319,9 +382,15 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
         keys = np.zeros(w, dtype=np.uint64)
         noisy = False
     capped = np.zeros(w, dtype=np.int64)
-    run = kernels.simulate_serial if w == 1 else kernels.simulate
-    run(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params), params.n_substeps,
-        params.n_beads, params.stop_check_every, capped)
+    starts = _lockstep_groups(robots, rods, obst) if lockstep and w > 1 else None
+    if starts is not None:
+        _lockstep.simulate_groups(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params),
+                                  params.n_substeps, params.n_beads, params.stop_check_every,
+                                  capped, starts)
+    else:
+        run = kernels.simulate_serial if w == 1 else kernels.simulate
+        run(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params), params.n_substeps,
+            params.n_beads, params.stop_check_every, capped)
     if return_info:
         return robots, rods, StepInfo(noise_keys=keys if noisy else None, capped_contacts=capped)
     return robots, rods

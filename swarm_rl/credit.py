@@ -234,8 +234,17 @@ def _credit(perf, p_virtual, p_cand, cand, cand_b, cand_i, team, guard_ratio):
 
 def _resimulate(model, config, env_of, cand_i, n_a, *, robots, rods, actions, present, obstacles,
                 target, sense, noise_keys) -> np.ndarray:
-    """Run the W packed worlds in one ``model.simulate`` call; returns their performance (W, R)."""
-    rows = np.arange(n_a, len(env_of))
+    """Run the W packed worlds in one ``model.simulate`` call; returns their performance (W, R).
+
+    The worlds go to the model env by env (each env's virtual world, then its candidates'), so
+    that worlds sharing a start state are adjacent: the engine runs such runs in lock-step
+    (``swarm_rl.envs.lockstep``), with results identical to any other order.
+    """
+    order = np.argsort(env_of, kind="stable")  # virtual worlds come first in env_of
+    inverse = np.empty_like(order)
+    inverse[order] = np.arange(len(order))
+    rows = inverse[n_a:]  # candidate c's world, in model order
+    env_of = env_of[order]
     robots_w = np.ascontiguousarray(robots[env_of], dtype=np.float64)  # (W, N, 3)
     rods_w = np.ascontiguousarray(rods[env_of], dtype=np.float64)  # (W, R, 3)
     present_w = present[env_of]  # fancy indexing copies
@@ -255,7 +264,7 @@ def _resimulate(model, config, env_of, cand_i, n_a, *, robots, rods, actions, pr
     rods_after = model.simulate(robots_w, rods_w, actions_w, present=present_w,
                                 obstacles=sel(obstacles), noise_keys=keys)
     perf = model.performance(rods_w, rods_after, target=sel(target), sense=sel(sense))
-    return np.asarray(perf, np.float64).reshape(len(env_of), -1)
+    return np.asarray(perf, np.float64).reshape(len(env_of), -1)[inverse]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -307,9 +307,10 @@ def test_near_candidates_and_replay_noise():
     want = (dist <= 60.0) & present
     assert out[N_CANDIDATES].tolist() == want.sum(-1).tolist()
     call = model.calls[0]
-    # every world replays its env's key: [virtual 0, virtual 1, candidates of 0..., of 1...]
+    # every world replays its env's key, env by env: [virtual 0, candidates of 0..., virtual 1,
+    # candidates of 1...] (worlds with one start state are adjacent, for the lock-step engine)
     np.testing.assert_array_equal(call["noise_keys"],
-                                  [3, 12] + [3] * int(want[0].sum()) + [12] * int(want[1].sum()))
+                                  [3] * (1 + int(want[0].sum())) + [12] * (1 + int(want[1].sum())))
 
 
 def test_replay_needs_recorded_noise():

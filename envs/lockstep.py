@@ -1,0 +1,853 @@
+"""Lock-step kernel: a group of near-identical worlds advanced together, vectorised across worlds.
+
+The counterfactual re-simulations of one real step (the virtual world plus one world per removed
+robot, MODEL.md §4.2) start from the same state and differ by one robot. Simulated one at a time
+they repeat the same neighbour searches, bead ranges and branches; here a group of up to
+``MAX_LANES`` such worlds ("lanes") shares one neighbour list (the union of the lanes' pairs) and
+evaluates every contact for all lanes in one loop that LLVM turns into SIMD instructions, with
+masks in place of branches.
+
+Exactness: each lane performs the same floating-point operations in the same order as
+:func:`swarm_rl.envs.kernels._simulate_world`; a pair or bead that is out of range in one lane adds
+an exact zero there. The result of every lane is bit-for-bit that of the scalar kernel
+(``tests/envs/test_lockstep.py`` checks it on packed, spread, multi-rod, obstacle, noisy and
+stop-rule worlds). Called only by :func:`swarm_rl.envs.physics.step`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from swarm_rl.envs.kernels import (
+    _NBR_CAP,
+    _OBS_CAP,
+    P_D,
+    P_DT,
+    P_EPS12,
+    P_FMAX,
+    P_MUF,
+    P_MUT,
+    P_RCAP2,
+    P_OMEGA,
+    P_RM,
+    P_RR,
+    P_RRS,
+    P_RTURN,
+    P_SIGMA,
+    P_SKIN,
+    P_STOPA,
+    P_STOPD,
+    P_SV,
+    P_VF,
+    P_VT,
+    P_ZETA,
+    P_ZPAR,
+    P_ZPERP,
+    P_ZROT,
+    _bead_range,
+    _simulate_world,
+)
+from swarm_rl.envs.noise import fill_normals, seed_state
+
+MAX_LANES = 32
+"""Worlds per lock-step group (a group runs on one thread; more lanes amortise its per-robot
+loop overheads better)."""
+MIN_LANES = 8
+"""Shorter runs of identical worlds run one world at a time: a group costs about as much as
+LANE_BLOCK * 0.45 scalar worlds (measured, packed N = 30)."""
+LANE_BLOCK = 16
+"""Lanes are padded to a multiple of this (LLVM's vectorised loops step 16 float64 at a time:
+4-wide AVX2 vectors, interleaved 4 times; a shorter loop would run its scalar remainder only)."""
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _kernel_masked(r2, inside, sigma2, eps12, fmax):
+    """:func:`kernels._kernel` without branches: g = 0 where not ``inside``; the same bits where
+    inside. Returns (g, capped) with capped = 1 for an inside pair at r = 0 or on the cap."""
+    ok = inside & (r2 > 0.0)
+    r2s = r2 if ok else sigma2
+    inv = 1.0 / r2s
+    s2 = sigma2 * inv
+    s6 = s2 * s2 * s2
+    g = eps12 * (s6 * s6 - s6) * inv
+    cap = g > fmax
+    g = fmax if cap else g
+    g = g if ok else 0.0
+    cp = 1 if (inside & ((r2 <= 0.0) | cap)) else 0
+    return g, cp
+
+
+@njit(cache=True, error_model="numpy")
+def _build_union_lists(x, y, pres, ox, oy, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx, mark):
+    """Verlet lists of the group: pair (i, j > i) listed if it is within sqrt(rc2) in any lane
+    where both are present (ascending j); likewise robot-obstacle pairs. x, y, pres (N, L).
+
+    Returns (robot_overflow, obstacle_overflow); on overflow the caller scans all pairs.
+    """
+    n, n_l = x.shape
+    over_r = False
+    count = 0
+    if n <= 64:
+        for i in range(n):
+            nbr_ptr[i] = count
+            for j in range(i + 1, n):
+                near = False
+                for k in range(n_l):
+                    if pres[i, k] and pres[j, k]:
+                        dx = x[j, k] - x[i, k]
+                        dy = y[j, k] - y[i, k]
+                        if dx * dx + dy * dy < rc2:
+                            near = True
+                            break
+                if near:
+                    if count >= nbr_idx.shape[0]:
+                        over_r = True
+                        break
+                    nbr_idx[count] = j
+                    count += 1
+            if over_r:
+                break
+        nbr_ptr[n] = count
+    else:
+        # Cell grid per lane; the union of the lanes' partners of i, ascending, via a mark array.
+        rc = math.sqrt(rc2)
+        keys = np.empty(n, dtype=np.int64)
+        order = np.empty((n_l, n), dtype=np.int64)
+        skeys = np.empty((n_l, n), dtype=np.int64)
+        for k in range(n_l):
+            for i in range(n):
+                cx = np.int64(math.floor(x[i, k] / rc))
+                cy = np.int64(math.floor(y[i, k] / rc))
+                keys[i] = (cx << np.int64(32)) + cy if pres[i, k] else np.iinfo(np.int64).max
+            o = np.argsort(keys)
+            order[k] = o
+            skeys[k] = keys[o]
+        for j in range(n):
+            mark[j] = -1
+        for i in range(n):
+            nbr_ptr[i] = count
+            start = count
+            for k in range(n_l):
+                if not pres[i, k]:
+                    continue
+                cx = np.int64(math.floor(x[i, k] / rc))
+                cy = np.int64(math.floor(y[i, k] / rc))
+                for ddx in range(-1, 2):
+                    for ddy in range(-1, 2):
+                        key = ((cx + ddx) << np.int64(32)) + (cy + ddy)
+                        a = np.searchsorted(skeys[k], key)
+                        while a < n and skeys[k, a] == key:
+                            j = order[k, a]
+                            a += 1
+                            if j <= i or mark[j] == i:
+                                continue
+                            dx = x[j, k] - x[i, k]
+                            dy = y[j, k] - y[i, k]
+                            if dx * dx + dy * dy < rc2:
+                                if count >= nbr_idx.shape[0]:
+                                    over_r = True
+                                    break
+                                mark[j] = i
+                                nbr_idx[count] = j
+                                count += 1
+                        if over_r:
+                            break
+                    if over_r:
+                        break
+                if over_r:
+                    break
+            if over_r:
+                break
+            nbr_idx[start:count].sort()
+        nbr_ptr[n] = count
+    over_o = False
+    count = 0
+    k_obst = ox.shape[0]
+    for i in range(n):
+        obs_ptr[i] = count
+        if over_o:
+            continue
+        for m in range(k_obst):
+            near = False
+            for k in range(n_l):
+                if pres[i, k]:
+                    dx = ox[m, k] - x[i, k]
+                    dy = oy[m, k] - y[i, k]
+                    if dx * dx + dy * dy < rc2:
+                        near = True
+                        break
+            if near:
+                if count >= obs_idx.shape[0]:
+                    over_o = True
+                    break
+                obs_idx[count] = m
+                count += 1
+    obs_ptr[n] = count
+    return over_r, over_o
+
+
+@njit(cache=True, error_model="numpy")
+def _count_capped(ax, ay, i, bx, by, j, ok, sigma2, eps12, fmax, capl):
+    """Per-lane capped-contact counts of the pair (a[i], b[j]) (rare; the hot loop only counts)."""
+    for k in range(capl.shape[0]):
+        sx = bx[j, k] - ax[i, k]
+        sy = by[j, k] - ay[i, k]
+        r2 = sx * sx + sy * sy
+        _, cp = _kernel_masked(r2, (ok[k] != 0.0) & (r2 < sigma2), sigma2, eps12, fmax)
+        capl[k] += cp
+
+
+@njit(cache=True, error_model="numpy")
+def _drive(active, acts, zeta, v_fwd, v_turn, omega, dt, vz, omz, dthz, cdz, sdz):
+    """Noiseless drive of each robot and lane: vz = zeta*v (0 when not driven), the turning
+    rate, its heading increment per substep and that increment's cos/sin (all constant over an
+    action; the scalar kernel's zeta * v * cos(theta) is (zeta * v) * cos(theta))."""
+    n, n_l = active.shape
+    for i in range(n):
+        for k in range(n_l):
+            if active[i, k]:
+                a = acts[i, k]
+                vz[i, k] = zeta * (v_fwd if a == 1 else v_turn)
+                omz[i, k] = omega if a == 2 else (-omega if a == 3 else 0.0)
+            else:
+                vz[i, k] = 0.0
+                omz[i, k] = 0.0
+            dthz[i, k] = omz[i, k] * dt
+        _turn_factors(dthz, cdz, sdz, i, n_l)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _turn_factors(dth, cd, sd, i, n_l):
+    """cos/sin of a heading increment exactly as :func:`kernels._rotate` evaluates them."""
+    for k in range(n_l):
+        d = dth[i, k]
+        if abs(d) < 0.01:
+            d2 = d * d
+            cd[i, k] = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0 - d2 / 720.0))
+            sd[i, k] = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0 - d2 / 5040.0)))
+        else:
+            cd[i, k] = math.cos(d)
+            sd[i, k] = math.sin(d)
+
+
+@njit(cache=True, error_model="numpy")
+def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads, check_every,
+                    capped):
+    """Advance L worlds in place by one action, in lock-step. pos (L, N, 3), rod (L, R, 3),
+    act/pres (L, N), obst (L, K, 2), keys (L,), capped (L,). Every lane's result equals
+    :func:`kernels._simulate_world` on that world bit for bit."""
+    n_w, n = pos.shape[0], pos.shape[1]
+    n_l = -(-n_w // LANE_BLOCK) * LANE_BLOCK  # padded lanes: absent robots, no forces
+    n_rod = rod.shape[1]
+    k_obst = obst.shape[1]
+    dt = prm[P_DT]
+    zeta = prm[P_ZETA]
+    inv_zeta = 1.0 / zeta
+    dt_zeta = dt / zeta  # robot mobility times dt (multiplications: divisions are slow)
+    sigma = prm[P_SIGMA]
+    sigma2 = sigma * sigma
+    fmax = prm[P_FMAX]
+    eps12 = prm[P_EPS12]
+    d = prm[P_D]
+    mu_t = prm[P_MUT]
+    mu_f = prm[P_MUF]
+    rm, rr, rrs, sv, rturn = prm[P_RM], prm[P_RR], prm[P_RRS], prm[P_SV], prm[P_RTURN]
+    s_par_fwd = math.sqrt(rm * rm + sv * sv)
+    s_par_turn = math.sqrt(rm * rm + sv * sv + rturn * rturn)
+    s_perp_turn = math.sqrt(rm * rm + rturn * rturn)
+    stop_d2 = prm[P_STOPD] * prm[P_STOPD]
+    stop_a = prm[P_STOPA]
+    use_stop = math.isfinite(stop_d2) or math.isfinite(stop_a)
+    skin = prm[P_SKIN]
+    rc2 = (sigma + skin) * (sigma + skin)
+    half_skin2 = 0.25 * skin * skin
+    c_beads = 0.5 * (n_beads - 1)
+    rod_len = d * (n_beads - 1)
+    lim = 0.5 * rod_len + sigma
+    rcap2 = prm[P_RCAP2]
+
+    # State, robot-major with lanes innermost: (N, L) and (R, L).
+    x = np.empty((n, n_l))
+    y = np.empty((n, n_l))
+    th = np.empty((n, n_l))
+    pr = np.empty((n, n_l), dtype=np.bool_)
+    acts = np.empty((n, n_l), dtype=np.int64)
+    for k in range(n_l):
+        src = k if k < n_w else 0
+        for i in range(n):
+            x[i, k] = pos[src, i, 0]
+            y[i, k] = pos[src, i, 1]
+            th[i, k] = pos[src, i, 2]
+            pr[i, k] = pres[src, i] and k < n_w
+            acts[i, k] = act[src, i] if k < n_w else 0
+    prf = np.empty((n, n_l))  # presence as 1.0 / 0.0, for the vectorised lane loops
+    for i in range(n):
+        for k in range(n_l):
+            prf[i, k] = 1.0 if pr[i, k] else 0.0
+    x0 = x.copy()
+    y0 = y.copy()
+    th0 = th.copy()
+    cth = np.cos(th)
+    sth = np.sin(th)
+    active = np.empty((n, n_l), dtype=np.bool_)
+    for i in range(n):
+        for k in range(n_l):
+            active[i, k] = pr[i, k] and acts[i, k] > 0
+    vz = np.empty((n, n_l))
+    omz = np.empty((n, n_l))
+    dthz = np.empty((n, n_l))
+    cdz = np.empty((n, n_l))
+    sdz = np.empty((n, n_l))
+    _drive(active, acts, zeta, prm[P_VF], prm[P_VT], prm[P_OMEGA], dt, vz, omz, dthz, cdz, sdz)
+    rx = np.empty((n_rod, n_l))
+    ry = np.empty((n_rod, n_l))
+    rp = np.empty((n_rod, n_l))
+    for k in range(n_l):
+        src = k if k < n_w else 0
+        for r in range(n_rod):
+            rx[r, k] = rod[src, r, 0]
+            ry[r, k] = rod[src, r, 1]
+            rp[r, k] = rod[src, r, 2]
+    ox = np.empty((k_obst, n_l))
+    oy = np.empty((k_obst, n_l))
+    for k in range(n_l):
+        src = k if k < n_w else 0
+        for m in range(k_obst):
+            ox[m, k] = obst[src, m, 0]
+            oy[m, k] = obst[src, m, 1]
+    fx = np.zeros((n, n_l))
+    fy = np.zeros((n, n_l))
+    om = np.zeros((n, n_l))
+    fperp = np.zeros((n, max(n_rod, 1), n_l))
+    frx = np.zeros((n_rod, n_l))
+    fry = np.zeros((n_rod, n_l))
+    trq = np.zeros((n_rod, n_l))
+    ce = np.empty((n_rod, n_l))
+    se = np.empty((n_rod, n_l))
+    u_rod_prev = np.zeros((n_rod, n_l))
+    rdth = np.empty((n_rod, n_l))  # rod turn per substep and its cos/sin
+    rcd = np.empty((n_rod, n_l))
+    rsd = np.empty((n_rod, n_l))
+    tmask = np.zeros((n, max(n_rod, 1), n_l))  # robot i touches rod r in lane k
+    tlist = np.empty((max(n_rod, 1), n), dtype=np.int64)  # robots touching rod r in any lane
+    n_tl = np.zeros(max(n_rod, 1), dtype=np.int64)
+    # friction scratch: per listed robot and lane, and per lane
+    fu = np.empty((n, n_l))
+    fc = np.empty((n, n_l))
+    ft = np.empty((n, n_l))
+    fphi = np.empty((n, n_l))
+    f_a = np.empty(n_l)
+    f_tol = np.empty(n_l)
+    f_n = np.empty(n_l)
+    f_u = np.empty(n_l)
+    f_lo = np.empty(n_l)
+    f_hi = np.empty(n_l)
+    f_done = np.empty(n_l)
+    f_s = np.empty(n_l)
+    f_st = np.empty(n_l)
+    zpar = prm[P_ZPAR]
+    nbr_ptr = np.zeros(n + 1, dtype=np.int64)
+    nbr_idx = np.empty(_NBR_CAP * n, dtype=np.int64)
+    obs_ptr = np.zeros(n + 1, dtype=np.int64)
+    obs_idx = np.empty(_OBS_CAP * n, dtype=np.int64)
+    mark = np.empty(n, dtype=np.int64)
+    xb = x.copy()
+    yb = y.copy()
+    # lane scratch
+    gx = np.empty(n_l)
+    gy = np.empty(n_l)
+    okp = np.empty(n_l)
+    gl = np.empty(n_l)
+    gl2 = np.empty(n_l)
+    loi = np.empty(n_l, dtype=np.int64)
+    h2_bits_max = np.iinfo(np.int64).max
+    bits1 = np.empty(1, dtype=np.int64)
+    float1 = bits1.view(np.float64)
+    hii = np.empty(n_l, dtype=np.int64)
+    inv_d = 1.0 / d
+    keep_t = 1.0 - mu_t
+    tl = np.empty(n_l)
+    hl = np.empty(n_l)
+    h2l = np.empty(n_l)
+    h2i = h2l.view(np.int64)  # the same memory: h^2 >= 0 orders like its int64 bit pattern
+    okl = np.empty(n_l)
+    acc_flat = np.empty(3 * n_l)
+    acc = acc_flat.reshape((3, n_l))  # a view, made once: sums of g*(s_j - t), s_j*g and g
+    fnl = np.empty(n_l)
+    capl = np.zeros(n_l, dtype=np.int64)
+    states = np.empty((n_l, 4), dtype=np.uint64)
+    nz = np.empty((n_l, 3 * n))
+    if noisy:
+        for k in range(n_l):
+            seed_state(keys[k if k < n_w else 0], states[k])
+    rebuild = True
+    brute_r = False
+    brute_o = False
+
+    for r in range(n_rod):  # rod axes, turned with the rods below (as the scalar kernel)
+        for k in range(n_l):
+            ce[r, k] = math.cos(rp[r, k])
+            se[r, k] = math.sin(rp[r, k])
+    for sub in range(n_sub):
+        if rebuild:
+            brute_r, brute_o = _build_union_lists(x, y, pr, ox, oy, rc2, nbr_ptr, nbr_idx,
+                                                  obs_ptr, obs_idx, mark)
+            xb[:, :] = x
+            yb[:, :] = y
+            rebuild = False
+        for r in range(n_rod):
+            n_tl[r] = 0
+            for k in range(n_l):
+                frx[r, k] = 0.0
+                fry[r, k] = 0.0
+                trq[r, k] = 0.0
+        # 1. noise, self-propulsion and turning (MODEL.md §2.3 steps 1 and 5)
+        if noisy:
+            for k in range(n_l):
+                fill_normals(states[k], nz[k], 3 * n)
+            for k in range(n_l):
+                for i in range(n):
+                    fx[i, k] = 0.0
+                    fy[i, k] = 0.0
+                    om[i, k] = 0.0
+                    n1 = nz[k, 3 * i]
+                    n2 = nz[k, 3 * i + 1]
+                    n3 = nz[k, 3 * i + 2]
+                    if not active[i, k]:
+                        if pr[i, k]:
+                            fx[i, k] = zeta * rm * n1
+                            fy[i, k] = zeta * rm * n2
+                            om[i, k] = rrs * n3
+                        continue
+                    a = acts[i, k]
+                    c = cth[i, k]
+                    s = sth[i, k]
+                    v = prm[P_VF] if a == 1 else prm[P_VT]
+                    sp = s_par_fwd if a == 1 else s_par_turn
+                    sq = rm if a == 1 else s_perp_turn
+                    fx[i, k] = zeta * ((v + sp * n1) * c - sq * n2 * s)
+                    fy[i, k] = zeta * ((v + sp * n1) * s + sq * n2 * c)
+                    om[i, k] = rr * n3
+                    if a == 2:
+                        om[i, k] += prm[P_OMEGA]
+                    elif a == 3:
+                        om[i, k] -= prm[P_OMEGA]
+        else:
+            # noiseless: force zeta*v*(cos, sin) and turning rate, vz = zeta*v per robot and lane
+            for i in range(n):
+                for k in range(n_l):
+                    fx[i, k] = vz[i, k] * cth[i, k]
+                for k in range(n_l):
+                    fy[i, k] = vz[i, k] * sth[i, k]
+                for k in range(n_l):
+                    om[i, k] = omz[i, k]
+        # 2. robot-obstacle
+        if k_obst > 0:
+            for i in range(n):
+                lo_k, hi_k = (0, k_obst) if brute_o else (obs_ptr[i], obs_ptr[i + 1])
+                for m in range(lo_k, hi_k):
+                    kk = m if brute_o else obs_idx[m]
+                    hit = 0
+                    ncap = 0
+                    for k in range(n_l):
+                        sx = ox[kk, k] - x[i, k]
+                        sy = oy[kk, k] - y[i, k]
+                        r2 = sx * sx + sy * sy
+                        inside = (prf[i, k] != 0.0) & (r2 < sigma2)
+                        g, cp = _kernel_masked(r2, inside, sigma2, eps12, fmax)
+                        gl[k] = g
+                        ncap += cp
+                        hit += 1 if inside else 0
+                    if ncap:
+                        _count_capped(x, y, i, ox, oy, kk, prf[i], sigma2, eps12, fmax, capl)
+                    if hit:
+                        for k in range(n_l):
+                            fx[i, k] -= gl[k] * (ox[kk, k] - x[i, k])
+                        for k in range(n_l):
+                            fy[i, k] -= gl[k] * (oy[kk, k] - y[i, k])
+        # 3. robot-robot, Newton's third law, ascending partner order
+        for i in range(n):
+            lo_j, hi_j = (i + 1, n) if brute_r else (nbr_ptr[i], nbr_ptr[i + 1])
+            for m in range(lo_j, hi_j):
+                j = m if brute_r else nbr_idx[m]
+                for k in range(n_l):
+                    okp[k] = prf[i, k] * prf[j, k]
+                hit = 0
+                ncap = 0
+                for k in range(n_l):
+                    sx = x[j, k] - x[i, k]
+                    sy = y[j, k] - y[i, k]
+                    r2 = sx * sx + sy * sy
+                    inside = (okp[k] != 0.0) & (r2 < sigma2)
+                    g, cp = _kernel_masked(r2, inside, sigma2, eps12, fmax)
+                    gl[k] = g
+                    ncap += cp
+                    hit += 1 if inside else 0
+                if ncap:
+                    _count_capped(x, y, i, x, y, j, okp, sigma2, eps12, fmax, capl)
+                if hit:
+                    for k in range(n_l):
+                        fx[i, k] -= gl[k] * (x[j, k] - x[i, k])
+                    for k in range(n_l):
+                        fy[i, k] -= gl[k] * (y[j, k] - y[i, k])
+                    for k in range(n_l):
+                        fx[j, k] += gl[k] * (x[j, k] - x[i, k])
+                    for k in range(n_l):
+                        fy[j, k] += gl[k] * (y[j, k] - y[i, k])
+        # 4. robot-rod contact, in each lane's rod frame
+        for i in range(n):
+            for r in range(n_rod):
+                # rod-frame coordinates t (axial), h (normal) in each lane; reach
+                for k in range(n_l):
+                    tl[k] = (x[i, k] - rx[r, k]) * ce[r, k] + (y[i, k] - ry[r, k]) * se[r, k]
+                for k in range(n_l):
+                    hl[k] = -(x[i, k] - rx[r, k]) * se[r, k] + (y[i, k] - ry[r, k]) * ce[r, k]
+                for k in range(n_l):
+                    h2l[k] = hl[k] * hl[k]
+                n_ok = 0
+                for k in range(n_l):
+                    ok = (abs(hl[k]) < sigma) & (abs(tl[k]) < lim) & (prf[i, k] != 0.0)
+                    okl[k] = 1.0 if ok else 0.0
+                    n_ok += 1 if ok else 0
+                if n_ok == 0:
+                    continue
+                for k in range(n_l):  # out of reach: h^2 = sigma^2, so no bead is in range
+                    h2l[k] = h2l[k] if okl[k] != 0.0 else sigma2
+                # bead range covering every lane in reach: each lane's beads within
+                # sqrt(sigma^2 - h^2) of t, widened as kernels._bead_range (integer min/max
+                # reductions vectorise; floating-point ones would not)
+                h2_bits = h2_bits_max  # min over lanes of h^2 >= 0, as its (monotone) bit pattern
+                for k in range(n_l):
+                    h2_bits = min(h2_bits, h2i[k])
+                bits1[0] = h2_bits
+                half = math.sqrt(sigma2 - float1[0])  # >= every lane's half-width
+                for k in range(n_l):
+                    loi[k] = int(np.floor((tl[k] - half) * inv_d + c_beads - 1e-6))
+                for k in range(n_l):
+                    hii[k] = int(np.ceil((tl[k] + half) * inv_d + c_beads + 1e-6))
+                lo_u = n_beads
+                hi_u = -1
+                for k in range(n_l):
+                    lo_u = min(lo_u, loi[k] if okl[k] != 0.0 else n_beads)
+                for k in range(n_l):
+                    hi_u = max(hi_u, hii[k] if okl[k] != 0.0 else -1)
+                lo_u = max(lo_u, 0)
+                hi_u = min(hi_u, n_beads - 1)
+                # beads lo_u..hi_u, in bead order: axial force, normal force, torque, sum of g
+                for q in range(3 * n_l):
+                    acc_flat[q] = 0.0
+                # can the force cap bind for this robot in any lane? (r^2 >= h^2 >= rcap2: no)
+                n_close = 0
+                for k in range(n_l):
+                    n_close += 1 if h2l[k] < rcap2 else 0
+                if n_close == 0:
+                    for j in range(lo_u, hi_u + 1):
+                        sj = (j - c_beads) * d
+                        for k in range(n_l):
+                            a_j = sj - tl[k]
+                            r2 = a_j * a_j + h2l[k]
+                            inside = r2 < sigma2
+                            r2s = r2 if inside else sigma2
+                            inv = 1.0 / r2s
+                            s2 = sigma2 * inv
+                            s6 = s2 * s2 * s2
+                            g = eps12 * (s6 * s6 - s6) * inv
+                            g = g if inside else 0.0
+                            acc[0, k] += g * a_j
+                            acc[1, k] += sj * g
+                            acc[2, k] += g
+                else:
+                    for j in range(lo_u, hi_u + 1):
+                        sj = (j - c_beads) * d
+                        for k in range(n_l):
+                            a_j = sj - tl[k]
+                            r2 = a_j * a_j + h2l[k]
+                            inside = r2 < sigma2
+                            g, cp = _kernel_masked(r2, inside, sigma2, eps12, fmax)
+                            capl[k] += cp
+                            acc[0, k] += g * a_j
+                            acc[1, k] += sj * g
+                            acc[2, k] += g
+                # transmitted force (lanes without contact have all sums 0 and add zeros)
+                for k in range(n_l):
+                    fnl[k] = -(hl[k] * acc[2, k])  # normal force on the rod
+                for k in range(n_l):
+                    gl[k] = (acc[0, k] * keep_t) * ce[r, k] - fnl[k] * se[r, k]
+                for k in range(n_l):
+                    gl2[k] = (acc[0, k] * keep_t) * se[r, k] + fnl[k] * ce[r, k]
+                for k in range(n_l):
+                    fx[i, k] -= gl[k]
+                for k in range(n_l):
+                    fy[i, k] -= gl2[k]
+                for k in range(n_l):
+                    frx[r, k] += gl[k]
+                for k in range(n_l):
+                    fry[r, k] += gl2[k]
+                for k in range(n_l):
+                    trq[r, k] += -(hl[k] * acc[1, k])
+                # touches (sum of g != 0) and their normal-force magnitude, for friction
+                n_t = 0
+                for k in range(n_l):
+                    tmask[i, r, k] = 1.0 if acc[2, k] != 0.0 else 0.0
+                for k in range(n_l):
+                    n_t += 1 if acc[2, k] != 0.0 else 0
+                for k in range(n_l):
+                    fperp[i, r, k] = acc[2, k] * abs(hl[k])  # 0 where not touching
+                if n_t:
+                    tlist[r, n_tl[r]] = i
+                    n_tl[r] += 1
+        # 6. rod-obstacle and 6b. rod-rod (lane by lane, as the scalar kernel)
+        if k_obst > 0 or n_rod > 1:
+            for k in range(n_l):
+                for r in range(n_rod):
+                    ex, ey = ce[r, k], se[r, k]
+                    for m in range(k_obst):
+                        px = ox[m, k] - rx[r, k]
+                        py = oy[m, k] - ry[r, k]
+                        t = px * ex + py * ey
+                        h = -px * ey + py * ex
+                        if abs(h) >= sigma or abs(t) >= lim:
+                            continue
+                        lo, hi = _bead_range(t, math.sqrt(sigma2 - h * h), d, n_beads)
+                        for j in range(lo, hi + 1):
+                            sj = (j - c_beads) * d
+                            sx = rx[r, k] + sj * ex - ox[m, k]
+                            sy = ry[r, k] + sj * ey - oy[m, k]
+                            r2 = sx * sx + sy * sy
+                            if r2 < sigma2:
+                                g, cp = _kernel_masked(r2, True, sigma2, eps12, fmax)
+                                capl[k] += cp
+                                frx[r, k] += g * sx
+                                fry[r, k] += g * sy
+                                trq[r, k] += sj * (ex * g * sy - ey * g * sx)
+                for ra in range(n_rod):
+                    for rb in range(ra + 1, n_rod):
+                        dcx = rx[rb, k] - rx[ra, k]
+                        dcy = ry[rb, k] - ry[ra, k]
+                        if dcx * dcx + dcy * dcy >= (rod_len + sigma) * (rod_len + sigma):
+                            continue
+                        for ja in range(n_beads):
+                            sa = (ja - c_beads) * d
+                            bax = rx[ra, k] + sa * ce[ra, k]
+                            bay = ry[ra, k] + sa * se[ra, k]
+                            px = bax - rx[rb, k]
+                            py = bay - ry[rb, k]
+                            t = px * ce[rb, k] + py * se[rb, k]
+                            h = -px * se[rb, k] + py * ce[rb, k]
+                            if abs(h) >= sigma or abs(t) >= lim:
+                                continue
+                            lo, hi = _bead_range(t, math.sqrt(sigma2 - h * h), d, n_beads)
+                            for jb in range(lo, hi + 1):
+                                sb = (jb - c_beads) * d
+                                sx = rx[rb, k] + sb * ce[rb, k] - bax
+                                sy = ry[rb, k] + sb * se[rb, k] - bay
+                                r2 = sx * sx + sy * sy
+                                if r2 < sigma2:
+                                    g, cp = _kernel_masked(r2, True, sigma2, eps12, fmax)
+                                    capl[k] += cp
+                                    frx[ra, k] -= g * sx
+                                    fry[ra, k] -= g * sy
+                                    trq[ra, k] -= sa * (ce[ra, k] * g * sy - se[ra, k] * g * sx)
+                                    frx[rb, k] += g * sx
+                                    fry[rb, k] += g * sy
+                                    trq[rb, k] += sb * (ce[rb, k] * g * sy - se[rb, k] * g * sx)
+        # 8. Coulomb friction along each rod: kernels._solve_friction in every lane at once,
+        #    dense over the robots touching in any lane (cap 0 and no sticking where a robot
+        #    does not touch, which adds exact zeros); each lane runs its own iterations
+        if mu_f > 0.0:
+            for r in range(n_rod):
+                nt_u = n_tl[r]
+                if nt_u == 0:
+                    continue
+                for m in range(nt_u):
+                    i = tlist[r, m]
+                    for k in range(n_l):
+                        fu[m, k] = (fx[i, k] * ce[r, k] + fy[i, k] * se[r, k]) * inv_zeta
+                    for k in range(n_l):
+                        fc[m, k] = mu_f * fperp[i, r, k]
+                    for k in range(n_l):
+                        ft[m, k] = tmask[i, r, k]
+                    for k in range(n_l):
+                        fphi[m, k] = 0.0
+                for k in range(n_l):
+                    f_a[k] = frx[r, k] * ce[r, k] + fry[r, k] * se[r, k]
+                for k in range(n_l):
+                    f_tol[k] = abs(f_a[k])
+                for m in range(nt_u):
+                    for k in range(n_l):
+                        f_tol[k] += fc[m, k]
+                for k in range(n_l):
+                    f_tol[k] = 1e-13 * (f_tol[k] + 1e-300)
+                for k in range(n_l):
+                    f_n[k] = 0.0
+                for m in range(nt_u):
+                    for k in range(n_l):
+                        f_n[k] += ft[m, k]
+                n_open = 0
+                for k in range(n_l):
+                    f_u[k] = u_rod_prev[r, k]
+                    f_lo[k] = -math.inf
+                    f_hi[k] = math.inf
+                    f_done[k] = 0.0 if f_n[k] > 0.0 else 1.0  # no touch: no friction
+                    n_open += 1 if f_n[k] > 0.0 else 0
+                for _ in range(200):
+                    if n_open == 0:
+                        break
+                    for k in range(n_l):
+                        f_s[k] = 0.0
+                    for k in range(n_l):
+                        f_st[k] = 0.0
+                    for m in range(nt_u):
+                        for k in range(n_l):
+                            z = zeta * (fu[m, k] - f_u[k])
+                            cap = fc[m, k]
+                            zc = cap if z > cap else (-cap if z < -cap else z)
+                            fphi[m, k] = zc if f_done[k] == 0.0 else fphi[m, k]
+                        for k in range(n_l):
+                            f_s[k] += fphi[m, k]
+                        for k in range(n_l):
+                            z = zeta * (fu[m, k] - f_u[k])
+                            cap = fc[m, k]
+                            stick = (ft[m, k] != 0.0) & (z <= cap) & (z >= -cap)
+                            f_st[k] += 1.0 if stick else 0.0
+                    n_open = 0
+                    for k in range(n_l):
+                        if f_done[k] != 0.0:
+                            continue
+                        u = f_u[k]
+                        h = zpar * u - f_a[k] - f_s[k]
+                        if abs(h) <= f_tol[k] + 1e-13 * zpar * abs(u):
+                            f_done[k] = 1.0
+                            continue
+                        if h < 0.0:
+                            f_lo[k] = u
+                        else:
+                            f_hi[k] = u
+                        un = u - h / (zpar + zeta * f_st[k])
+                        if not (f_lo[k] < un < f_hi[k]):
+                            un = 0.5 * (f_lo[k] + f_hi[k])
+                        if un == u:
+                            f_done[k] = 1.0
+                            continue
+                        f_u[k] = un
+                        n_open += 1
+                for k in range(n_l):
+                    if f_n[k] > 0.0:
+                        u_rod_prev[r, k] = f_u[k]
+                for k in range(n_l):
+                    f_s[k] = 0.0
+                for m in range(nt_u):
+                    i = tlist[r, m]
+                    for k in range(n_l):
+                        fx[i, k] -= fphi[m, k] * ce[r, k]
+                    for k in range(n_l):
+                        fy[i, k] -= fphi[m, k] * se[r, k]
+                    for k in range(n_l):
+                        f_s[k] += fphi[m, k]
+                for k in range(n_l):
+                    frx[r, k] += f_s[k] * ce[r, k]
+                for k in range(n_l):
+                    fry[r, k] += f_s[k] * se[r, k]
+        # 9. move robots
+        n_far = 0
+        for i in range(n):
+            for k in range(n_l):
+                x[i, k] += fx[i, k] * dt_zeta
+            for k in range(n_l):
+                y[i, k] += fy[i, k] * dt_zeta
+            for k in range(n_l):
+                ddx = x[i, k] - xb[i, k]
+                ddy = y[i, k] - yb[i, k]
+                n_far += 1 if ddx * ddx + ddy * ddy > half_skin2 else 0
+            if noisy:  # the increment varies per substep (noiseless: constant, precomputed)
+                for k in range(n_l):
+                    dthz[i, k] = om[i, k] * dt
+                _turn_factors(dthz, cdz, sdz, i, n_l)
+            # heading: unchanged where dth = 0, as the scalar kernel
+            for k in range(n_l):
+                gl[k] = cth[i, k]
+            for k in range(n_l):
+                c = gl[k]
+                s = sth[i, k]
+                cd = cdz[i, k]
+                sd = sdz[i, k]
+                cth[i, k] = (c * cd - s * sd) if dthz[i, k] != 0.0 else c
+            for k in range(n_l):
+                c = gl[k]
+                s = sth[i, k]
+                cd = cdz[i, k]
+                sd = sdz[i, k]
+                sth[i, k] = (s * cd + c * sd) if dthz[i, k] != 0.0 else s
+            for k in range(n_l):
+                dz = dthz[i, k]
+                t0 = th[i, k]
+                th[i, k] = (t0 + dz) if dz != 0.0 else t0
+        rebuild = n_far > 0
+        # 10. move rods
+        for r in range(n_rod):
+            for k in range(n_l):
+                ex, ey = ce[r, k], se[r, k]
+                fpl = frx[r, k] * ex + fry[r, k] * ey
+                fpx = fpl * ex
+                fpy = fpl * ey
+                rx[r, k] += dt * (fpx / prm[P_ZPAR] + (frx[r, k] - fpx) / prm[P_ZPERP])
+                ry[r, k] += dt * (fpy / prm[P_ZPAR] + (fry[r, k] - fpy) / prm[P_ZPERP])
+                rdth[r, k] = dt * trq[r, k] / prm[P_ZROT]
+            for k in range(n_l):
+                rp[r, k] = (rp[r, k] + rdth[r, k]) if rdth[r, k] != 0.0 else rp[r, k]
+            _turn_factors(rdth, rcd, rsd, r, n_l)
+            for k in range(n_l):
+                gl[k] = ce[r, k]
+            for k in range(n_l):
+                c = gl[k]
+                s = se[r, k]
+                ce[r, k] = (c * rcd[r, k] - s * rsd[r, k]) if rdth[r, k] != 0.0 else c
+            for k in range(n_l):
+                c = gl[k]
+                s = se[r, k]
+                se[r, k] = (s * rcd[r, k] + c * rsd[r, k]) if rdth[r, k] != 0.0 else s
+        # the rig's stop rule, at its tracking rate
+        if use_stop and (sub + 1) % check_every == 0:
+            for i in range(n):
+                for k in range(n_l):
+                    if active[i, k]:
+                        if acts[i, k] == 1:
+                            ddx = x[i, k] - x0[i, k]
+                            ddy = y[i, k] - y0[i, k]
+                            if ddx * ddx + ddy * ddy >= stop_d2:
+                                active[i, k] = False
+                        elif abs(th[i, k] - th0[i, k]) >= stop_a:
+                            active[i, k] = False
+            _drive(active, acts, zeta, prm[P_VF], prm[P_VT], prm[P_OMEGA], dt, vz, omz, dthz,
+                   cdz, sdz)
+    for k in range(n_w):
+        for i in range(n):
+            pos[k, i, 0] = x[i, k]
+            pos[k, i, 1] = y[i, k]
+            pos[k, i, 2] = th[i, k]
+        for r in range(n_rod):
+            rod[k, r, 0] = rx[r, k]
+            rod[k, r, 1] = ry[r, k]
+            rod[k, r, 2] = rp[r, k]
+        capped[k] = capl[k]
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def simulate_groups(robots, rods, actions, present, obstacles, keys, noisy, prm, n_sub, n_beads,
+                    check_every, capped, starts):
+    """Advance W worlds in place, group g = worlds starts[g]:starts[g+1] in lock-step (a group of
+    one world runs the scalar kernel); parallel over groups."""
+    for g in prange(starts.shape[0] - 1):
+        lo = starts[g]
+        hi = starts[g + 1]
+        if hi - lo == 1:
+            capped[lo] = _simulate_world(robots[lo], rods[lo], actions[lo], present[lo],
+                                         obstacles[lo], keys[lo], noisy, prm, n_sub, n_beads,
+                                         check_every)
+        else:
+            _simulate_lanes(robots[lo:hi], rods[lo:hi], actions[lo:hi], present[lo:hi],
+                            obstacles[lo:hi], keys[lo:hi], noisy, prm, n_sub, n_beads,
+                            check_every, capped[lo:hi])
