@@ -1,8 +1,8 @@
 """Counterfactual credit: speed next to the plain env, and a cheaper re-simulation model's agreement.
 
-    python benchmarks/credit.py [--n 30 100] [--b 1 16] [--steps 5] [--substeps 100 50]
+    python benchmarks/credit.py [--n 30 100] [--b 1 16] [--steps 5] [--repeats 3] [--substeps 100 50]
                                 [--agree-steps 30] [--agree-tasks rotation transport]
-                                [--skip-speed] [--skip-agreement]
+                                [--policy RUN] [--skip-speed] [--skip-agreement]
 
 Speed: env-steps/s and agent-steps/s of ``make_env("rotation")`` alone and wrapped in
 ``CounterfactualCredit`` (candidates "touch", the authors' rule), robots on the start grid or
@@ -10,10 +10,11 @@ packed against the rod (the expensive case), uniformly random actions; the exact
 own physics, 900 substeps) and cheaper models (same action duration, fewer longer substeps).
 The authors' serial figures (MODEL.md §9, issue 4) are printed alongside.
 
-Agreement: over a rollout of a rod-pushing heuristic policy (turn towards the rod, drive, 20%
-random actions) from the start grid (no trained policy is needed for this), each step's credit
-under the exact and the cheap models (the same real steps, touch bonus off): Pearson correlation over the candidates' rewards, and the fraction of
-"robots that matter" (|exact reward| >= 10% of that step's largest) whose credit has the same sign.
+Agreement: over a rollout of a trained policy (``--policy RUN``, a run of ``recipes/*.py``) or of a
+rod-pushing heuristic (turn towards the rod, drive, 20% random actions) from the start grid, each
+step's credit under the exact and the cheap models (the same real steps, touch bonus off): Pearson
+correlation over the candidates' rewards, and the fraction of "robots that matter" (|exact
+reward| >= 10% of that step's largest) whose credit has the same sign.
 """
 
 from __future__ import annotations
@@ -44,7 +45,10 @@ def start(env, base, layout: str):
     td = env.reset()
     if layout == "packed":
         n_env, n = td[K.ROBOTS].shape[:2]
-        td[K.ROBOTS] = torch.as_tensor(np.repeat(packed_at_rod(n)[None], n_env, 0))
+        robots = np.repeat(packed_at_rod(n)[None], n_env, 0)
+        # each env slightly different, as in training (identical envs would run in lock-step)
+        robots += np.random.default_rng(0).normal(0.0, [0.2, 0.2, 0.1], robots.shape)
+        td[K.ROBOTS] = torch.as_tensor(robots)
         td = base.reset(td, set_state=True)  # TransformedEnv.reset keeps only state-spec keys
     return td
 
@@ -70,22 +74,28 @@ def pushing_policy(td, gen, eps: float = 0.2):
     return td
 
 
-def time_env(env, base, layout: str, steps: int) -> tuple[float, float]:
-    """Seconds per env step (batch of B worlds) and mean candidates per world-step."""
+def time_env(env, base, layout: str, steps: int, repeats: int = 1) -> tuple[float, float]:
+    """Seconds per env step (batch of B worlds) and mean candidates per world-step: the best of
+    ``repeats`` identical rounds of ``steps`` steps (as timeit does: this shared machine's speed
+    drifts by tens of percent over minutes; the best round is the machine at its own speed)."""
     gen = torch.Generator().manual_seed(0)
     td = start(env, base, layout)
-    td = step_mdp(env.step(random_policy(td, gen)))  # warm up (numba compile, caches)
-    td = start(env, base, layout)
-    cands, t_total = [], 0.0
-    for _ in range(steps):
-        td = random_policy(td, gen)
-        t0 = time.perf_counter()
-        td = env.step(td)
-        t_total += time.perf_counter() - t0
-        if (K.CREDIT, "n_candidates") in td["next"].keys(True):
-            cands.append(td["next", K.CREDIT, "n_candidates"].float().mean().item())
-        td = step_mdp(td)
-    return t_total / steps, float(np.mean(cands)) if cands else 0.0
+    step_mdp(env.step(random_policy(td, gen)))  # warm up (numba compile, caches)
+    best, cands = math.inf, []
+    for _ in range(repeats):
+        gen = torch.Generator().manual_seed(0)
+        td = start(env, base, layout)
+        cands, t_total = [], 0.0
+        for _ in range(steps):
+            td = random_policy(td, gen)
+            t0 = time.perf_counter()
+            td = env.step(td)
+            t_total += time.perf_counter() - t0
+            if (K.CREDIT, "n_candidates") in td["next"].keys(True):
+                cands.append(td["next", K.CREDIT, "n_candidates"].float().mean().item())
+            td = step_mdp(td)
+        best = min(best, t_total / steps)
+    return best, float(np.mean(cands)) if cands else 0.0
 
 
 def speed(args) -> None:
@@ -97,7 +107,7 @@ def speed(args) -> None:
         for layout in ("grid", "packed"):
             for b in args.b:
                 base = make_env("rotation", n_agents=n, num_envs=b, seed=0)
-                plain, _ = time_env(base, base, layout, args.steps)
+                plain, _ = time_env(base, base, layout, args.steps, args.repeats)
                 rows = [("plain", plain, 0.0)]
                 models = [("exact", base.sim_model())]
                 if layout == "packed" and n == args.n[0]:
@@ -105,7 +115,7 @@ def speed(args) -> None:
                                for s in args.substeps if s != base.params.n_substeps]
                 for name, model in models:
                     env = TransformedEnv(base, CounterfactualCredit(model))
-                    t, cand = time_env(env, base, layout, args.steps)
+                    t, cand = time_env(env, base, layout, args.steps, args.repeats)
                     rows.append((name, t, cand))
                 for name, t, cand in rows:
                     per_env_ms = 1e3 * t / b
@@ -115,8 +125,21 @@ def speed(args) -> None:
                           f"{b / t:9.1f} {b * n / t:10.0f} {t / plain:8.2f} {per_env_ms:9.2f} {vs:>10}")
 
 
+def trained_policy(run: str, task: str):
+    """The policy of a training run (``recipes/*.py``, checked to be for this task) and the swarm
+    size it was trained with."""
+    from swarm_rl import load_run
+
+    policy, options = load_run(run, expect={"task": task})
+    return (lambda td, gen: policy(td)), int(options["n_agents"])
+
+
 def agreement(args, task: str) -> None:
     n, b = 30, 4
+    act, source = pushing_policy, "a rod-pushing policy"
+    if args.policy:  # the run's own swarm size
+        act, n = trained_policy(args.policy, task)
+        source = f"the trained policy of {args.policy}"
     base = make_env(task, n_agents=n, num_envs=b, seed=1)
     # touch bonus off: it is the same under both models and would inflate the correlation
     exact = CounterfactualCredit(base.sim_model(), touch_bonus=0.0)
@@ -127,7 +150,8 @@ def agreement(args, task: str) -> None:
     td = env.reset()
     exact_r, cheap_r, matter, cand_mask = [], {s: [] for s in cheap}, [], []
     for _ in range(args.agree_steps):
-        td = env.step(pushing_policy(td, gen))
+        with torch.no_grad():
+            td = env.step(act(td, gen))
         nxt = td["next"]
         res = exact.compute(td, nxt)
         exact_r.append(res.reward)
@@ -139,7 +163,7 @@ def agreement(args, task: str) -> None:
         td = env.reset(step_mdp(td)) if bool(nxt["done"].any()) else step_mdp(td)
     exact_r, cand_mask, matter = map(np.stack, (exact_r, cand_mask, matter))
     print(f"\n== agreement of cheap re-simulation models with the exact one ({task}, N={n}, B={b}, "
-          f"{args.agree_steps} steps of a rod-pushing policy; {int(cand_mask.sum())} candidate "
+          f"{args.agree_steps} steps of {source}; {int(cand_mask.sum())} candidate "
           f"rewards, {int(matter.sum())} that matter) ==")
     print(f"{'substeps':>8} {'dt_s':>8} {'corr(cand)':>10} {'1-corr':>9} {'corr(all)':>10} "
           f"{'same sign':>10} {'max |dr|':>9}")
@@ -156,12 +180,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, nargs="+", default=[30, 100], help="swarm sizes")
     parser.add_argument("--b", type=int, nargs="+", default=[1, 16], help="envs per batch")
-    parser.add_argument("--steps", type=int, default=5, help="timed env steps per row")
+    parser.add_argument("--steps", type=int, default=5, help="timed env steps per round")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds per row; the best is shown")
     parser.add_argument("--substeps", type=int, nargs="+", default=[100, 50],
                         help="substeps of the cheaper re-simulation models (exact: 900)")
     parser.add_argument("--agree-steps", type=int, default=30, help="rollout length for agreement")
     parser.add_argument("--agree-tasks", nargs="+", default=["rotation", "transport"],
                         help="tasks of the agreement rollouts")
+    parser.add_argument("--policy", default=None,
+                        help="a training run (or checkpoint) whose policy drives the agreement "
+                             "rollout (default: a rod-pushing heuristic); use with one task")
     parser.add_argument("--skip-speed", action="store_true")
     parser.add_argument("--skip-agreement", action="store_true")
     args = parser.parse_args()

@@ -505,17 +505,14 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
                     tl[k] = (x[i, k] - rx[r, k]) * ce[r, k] + (y[i, k] - ry[r, k]) * se[r, k]
                 for k in range(n_l):
                     hl[k] = -(x[i, k] - rx[r, k]) * se[r, k] + (y[i, k] - ry[r, k]) * ce[r, k]
-                for k in range(n_l):
-                    h2l[k] = hl[k] * hl[k]
                 n_ok = 0
-                for k in range(n_l):
+                for k in range(n_l):  # out of reach: h^2 := sigma^2, so no bead is in range
                     ok = (abs(hl[k]) < sigma) & (abs(tl[k]) < lim) & (prf[i, k] != 0.0)
                     okl[k] = 1.0 if ok else 0.0
+                    h2l[k] = hl[k] * hl[k] if ok else sigma2
                     n_ok += 1 if ok else 0
                 if n_ok == 0:
                     continue
-                for k in range(n_l):  # out of reach: h^2 = sigma^2, so no bead is in range
-                    h2l[k] = h2l[k] if okl[k] != 0.0 else sigma2
                 # bead range covering every lane in reach: each lane's beads within
                 # sqrt(sigma^2 - h^2) of t, widened as kernels._bead_range (integer min/max
                 # reductions vectorise; floating-point ones would not)
@@ -524,16 +521,14 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
                     h2_bits = min(h2_bits, h2i[k])
                 bits1[0] = h2_bits
                 half = math.sqrt(sigma2 - float1[0])  # >= every lane's half-width
-                for k in range(n_l):
-                    loi[k] = int(np.floor((tl[k] - half) * inv_d + c_beads - 1e-6))
-                for k in range(n_l):
-                    hii[k] = int(np.ceil((tl[k] + half) * inv_d + c_beads + 1e-6))
                 lo_u = n_beads
                 hi_u = -1
                 for k in range(n_l):
-                    lo_u = min(lo_u, loi[k] if okl[k] != 0.0 else n_beads)
+                    lo_k = int(np.floor((tl[k] - half) * inv_d + c_beads - 1e-6))
+                    lo_u = min(lo_u, lo_k if okl[k] != 0.0 else n_beads)
                 for k in range(n_l):
-                    hi_u = max(hi_u, hii[k] if okl[k] != 0.0 else -1)
+                    hi_k = int(np.ceil((tl[k] + half) * inv_d + c_beads + 1e-6))
+                    hi_u = max(hi_u, hi_k if okl[k] != 0.0 else -1)
                 lo_u = max(lo_u, 0)
                 hi_u = min(hi_u, n_beads - 1)
                 # beads lo_u..hi_u, in bead order: axial force, normal force, torque, sum of g
@@ -572,30 +567,23 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
                             acc[1, k] += sj * g
                             acc[2, k] += g
                 # transmitted force (lanes without contact have all sums 0 and add zeros)
+                # (normal force on the rod -h * sum g; each loop writes one array)
                 for k in range(n_l):
-                    fnl[k] = -(hl[k] * acc[2, k])  # normal force on the rod
+                    fx[i, k] -= (acc[0, k] * keep_t) * ce[r, k] - (-(hl[k] * acc[2, k])) * se[r, k]
                 for k in range(n_l):
-                    gl[k] = (acc[0, k] * keep_t) * ce[r, k] - fnl[k] * se[r, k]
+                    fy[i, k] -= (acc[0, k] * keep_t) * se[r, k] + (-(hl[k] * acc[2, k])) * ce[r, k]
                 for k in range(n_l):
-                    gl2[k] = (acc[0, k] * keep_t) * se[r, k] + fnl[k] * ce[r, k]
+                    frx[r, k] += (acc[0, k] * keep_t) * ce[r, k] - (-(hl[k] * acc[2, k])) * se[r, k]
                 for k in range(n_l):
-                    fx[i, k] -= gl[k]
-                for k in range(n_l):
-                    fy[i, k] -= gl2[k]
-                for k in range(n_l):
-                    frx[r, k] += gl[k]
-                for k in range(n_l):
-                    fry[r, k] += gl2[k]
+                    fry[r, k] += (acc[0, k] * keep_t) * se[r, k] + (-(hl[k] * acc[2, k])) * ce[r, k]
                 for k in range(n_l):
                     trq[r, k] += -(hl[k] * acc[1, k])
                 # touches (sum of g != 0) and their normal-force magnitude, for friction
                 n_t = 0
                 for k in range(n_l):
                     tmask[i, r, k] = 1.0 if acc[2, k] != 0.0 else 0.0
-                for k in range(n_l):
-                    n_t += 1 if acc[2, k] != 0.0 else 0
-                for k in range(n_l):
                     fperp[i, r, k] = acc[2, k] * abs(hl[k])  # 0 where not touching
+                    n_t += 1 if acc[2, k] != 0.0 else 0
                 if n_t:
                     tlist[r, n_tl[r]] = i
                     n_tl[r] += 1
@@ -662,30 +650,28 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
                 nt_u = n_tl[r]
                 if nt_u == 0:
                     continue
+                for k in range(n_l):
+                    f_a[k] = frx[r, k] * ce[r, k] + fry[r, k] * se[r, k]
+                for k in range(n_l):
+                    f_tol[k] = abs(f_a[k])  # the scale |A| + sum of caps, in robot order
+                for k in range(n_l):
+                    f_n[k] = 0.0
                 for m in range(nt_u):
                     i = tlist[r, m]
                     for k in range(n_l):
                         fu[m, k] = (fx[i, k] * ce[r, k] + fy[i, k] * se[r, k]) * inv_zeta
                     for k in range(n_l):
-                        fc[m, k] = mu_f * fperp[i, r, k]
+                        c = mu_f * fperp[i, r, k]
+                        fc[m, k] = c
+                        f_tol[k] += c
                     for k in range(n_l):
-                        ft[m, k] = tmask[i, r, k]
+                        t = tmask[i, r, k]
+                        ft[m, k] = t
+                        f_n[k] += t
                     for k in range(n_l):
                         fphi[m, k] = 0.0
                 for k in range(n_l):
-                    f_a[k] = frx[r, k] * ce[r, k] + fry[r, k] * se[r, k]
-                for k in range(n_l):
-                    f_tol[k] = abs(f_a[k])
-                for m in range(nt_u):
-                    for k in range(n_l):
-                        f_tol[k] += fc[m, k]
-                for k in range(n_l):
                     f_tol[k] = 1e-13 * (f_tol[k] + 1e-300)
-                for k in range(n_l):
-                    f_n[k] = 0.0
-                for m in range(nt_u):
-                    for k in range(n_l):
-                        f_n[k] += ft[m, k]
                 n_open = 0
                 for k in range(n_l):
                     f_u[k] = u_rod_prev[r, k]
@@ -705,12 +691,9 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
                             z = zeta * (fu[m, k] - f_u[k])
                             cap = fc[m, k]
                             zc = cap if z > cap else (-cap if z < -cap else z)
-                            fphi[m, k] = zc if f_done[k] == 0.0 else fphi[m, k]
-                        for k in range(n_l):
-                            f_s[k] += fphi[m, k]
-                        for k in range(n_l):
-                            z = zeta * (fu[m, k] - f_u[k])
-                            cap = fc[m, k]
+                            zc = zc if f_done[k] == 0.0 else fphi[m, k]
+                            fphi[m, k] = zc
+                            f_s[k] += zc
                             stick = (ft[m, k] != 0.0) & (z <= cap) & (z >= -cap)
                             f_st[k] += 1.0 if stick else 0.0
                     n_open = 0
