@@ -384,13 +384,16 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
     capped = np.zeros(w, dtype=np.int64)
     starts = _lockstep_groups(robots, rods, obst) if lockstep and w > 1 else None
     if starts is not None:
-        _lockstep.simulate_groups(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params),
-                                  params.n_substeps, params.n_beads, params.stop_check_every,
-                                  capped, starts)
+        # groups differ in cost (how many worlds, how many contacts): hand them out one by one
+        with numba.parallel_chunksize(1):
+            _lockstep.simulate_groups(robots, rods, acts, pres, obst, keys, noisy,
+                                      _pack_params(params), params.n_substeps, params.n_beads,
+                                      params.stop_check_every, capped, starts)
     else:
         run = kernels.simulate_serial if w == 1 else kernels.simulate
-        run(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params), params.n_substeps,
-            params.n_beads, params.stop_check_every, capped)
+        with numba.parallel_chunksize(1):  # worlds differ in cost (contacts): one by one
+            run(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params),
+                params.n_substeps, params.n_beads, params.stop_check_every, capped)
     if return_info:
         return robots, rods, StepInfo(noise_keys=keys if noisy else None, capped_contacts=capped)
     return robots, rods

@@ -232,20 +232,30 @@ def _observe_parallel(n_chunks, robots, present, obj_x, obj_y, team, n_rods, n_b
 
 
 @njit(cache=True, error_model="numpy")
-def _nearest_bead_kernel(robots, beads, out):
-    """out[w, i] = distance from robot i to its nearest bead of any rod (inf without rods)."""
+def _nearest_bead_kernel(robots, rods, spacing, n_beads, out):
+    """out[w, i] = distance from robot i to its nearest bead of any rod (inf without rods).
+
+    In a rod's frame a robot at axial t and normal offset h is nearest to the bead whose axial
+    coordinate is nearest to t (the beads are evenly spaced on a line): O(1) per robot and rod.
+    """
     n_worlds, n = robots.shape[0], robots.shape[1]
-    n_rods, n_beads = beads.shape[1], beads.shape[2]
-    for idx in range(n_worlds * n):
-        wi = idx // n
-        i = idx - wi * n
-        best = np.inf
-        for rr in range(n_rods):
-            for m in range(n_beads):
-                dx = beads[wi, rr, m, 0] - robots[wi, i, 0]
-                dy = beads[wi, rr, m, 1] - robots[wi, i, 1]
-                best = min(best, dx * dx + dy * dy)
-        out[wi, i] = math.sqrt(best)
+    c_beads = 0.5 * (n_beads - 1)
+    for wi in range(n_worlds):
+        for i in range(n):
+            out[wi, i] = np.inf
+        for rr in range(rods.shape[1]):
+            ex = math.cos(rods[wi, rr, 2])
+            ey = math.sin(rods[wi, rr, 2])
+            for i in range(n):
+                px = robots[wi, i, 0] - rods[wi, rr, 0]
+                py = robots[wi, i, 1] - rods[wi, rr, 1]
+                t = px * ex + py * ey
+                h = -px * ey + py * ex
+                j = min(max(np.floor(t / spacing + c_beads + 0.5), 0.0), n_beads - 1.0)
+                a = (j - c_beads) * spacing - t
+                out[wi, i] = min(out[wi, i], a * a + h * h)
+        for i in range(n):
+            out[wi, i] = math.sqrt(out[wi, i])
 
 
 @njit(cache=True, error_model="numpy")
@@ -418,7 +428,7 @@ def rod_distance(robots, rods, rod_length_um: float = 96.0, n_beads: int = 60) -
     spacing = _bead_geometry(rod_length_um, n_beads)
     robots, rods = _robots_rods(robots, rods)
     out = np.empty(robots.shape[:2])
-    _nearest_bead_kernel(robots, _segment_points(rods, spacing, n_beads), out)
+    _nearest_bead_kernel(robots, rods, spacing, n_beads, out)
     return out
 
 
@@ -469,7 +479,7 @@ def observe(robots, rods, *, cones: int, cone_angle: float, target=None, obstacl
     else:
         _observe_rows(0, n_worlds * n, *args)
     near = np.empty((n_worlds, n))
-    _nearest_bead_kernel(robots, beads, near)
+    _nearest_bead_kernel(robots, rods, spacing, n_beads, near)
     touch = np.zeros((n_worlds, n), dtype=bool)
     _touch_kernel(robots, present, near, TOUCH_DISTANCE_UM, touch)
     if return_distance:

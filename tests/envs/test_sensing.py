@@ -257,6 +257,16 @@ def test_rod_distance_and_beads():
         math.hypot(6.0, SPACING / 2), rel=1e-12)  # the nearest of any rod; float64
 
 
+
+def test_rod_distance_equals_the_nearest_of_all_beads():
+    """The O(1) rule (the bead nearest in axial coordinate) against every bead, many rods."""
+    rng = np.random.default_rng(7)
+    robots = np.concatenate([rng.uniform(-80, 80, (3, 200, 2)), rng.uniform(0, 6.3, (3, 200, 1))], -1)
+    rods = np.concatenate([rng.uniform(-30, 30, (3, 2, 2)), rng.uniform(-4, 4, (3, 2, 1))], -1)
+    beads = rod_beads(rods).reshape(3, 1, -1, 2)  # (W, 1, R * M, 2)
+    brute = np.sqrt(((robots[:, :, None, :2] - beads) ** 2).sum(-1)).min(-1)
+    np.testing.assert_allclose(rod_distance(robots, rods), brute, rtol=1e-12, atol=1e-12)
+
 # ---------------------------------------------------------------------------------------------
 # Masks
 
