@@ -1,6 +1,6 @@
 """Physics engine speed: world-steps per second (one world-step = one action = all substeps).
 
-    python benchmarks/physics.py [--n 30 100 200 1000] [--w 1 32] [--steps 10]
+    python benchmarks/physics.py [--n 30 100 200 1000] [--w 1 32] [--steps 10] [--counterfactual B]
 
 Robots either spread on the start grid (MODEL.md §5) or packed around the rod facing it (the
 expensive case: many contacts, friction active); noise on, uniformly random actions, as the
@@ -63,12 +63,39 @@ def bench(n: int, w: int, layout: str, steps: int, params: PhysicsParams) -> flo
     return (time.perf_counter() - t0) / (steps * w)
 
 
+def bench_counterfactual(n: int, b: int, steps: int, params: PhysicsParams) -> dict[bool, float]:
+    """CPU seconds per world of the credit layout: B envs x (1 virtual + N one-robot-removed)
+    noiseless worlds from the packed start, one-world-at-a-time vs lock-step (best of ``steps``;
+    CPU time, summed over threads, is steadier than wall time on a shared machine)."""
+    rng = np.random.default_rng(0)
+    one = packed_at_rod(n)
+    w = b * (n + 1)
+    robots = np.repeat(one[None], w, axis=0)
+    rods = np.repeat(np.array([[[0.0, 0.0, math.pi / 2]]]), w, axis=0)
+    actions = np.repeat(rng.integers(0, 4, size=(b, 1, n)), n + 1, axis=1).reshape(w, n)
+    present = np.ones((w, n), bool)
+    rows = np.arange(w) % (n + 1)
+    present[rows > 0, rows[rows > 0] - 1] = False
+    out = {}
+    for lockstep in (False, True):
+        step(robots, rods, actions, params, present=present, lockstep=lockstep)  # warm up
+        best = math.inf
+        for _ in range(steps):
+            t0 = time.process_time()
+            step(robots, rods, actions, params, present=present, lockstep=lockstep)
+            best = min(best, time.process_time() - t0)
+        out[lockstep] = best / w
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, nargs="+", default=[30, 100, 200, 1000])
     ap.add_argument("--w", type=int, nargs="+", default=[1, 32])
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--preset", default="reference", choices=["reference", "experiment"])
+    ap.add_argument("--counterfactual", type=int, default=0, metavar="B",
+                    help="also time the credit layout of B envs (lock-step vs one at a time)")
     args = ap.parse_args()
     params = getattr(PhysicsParams, args.preset)()
     import numba
@@ -84,6 +111,15 @@ def main() -> None:
                 ref = FORTRAN_MS.get(n, (math.nan, math.nan))[k]
                 print(f"{n:>5} {w:>3} {layout:>7} {sec * 1e3:>14.3f} {1.0 / sec:>14.1f} "
                       f"{ref:>11.1f} {ref / (sec * 1e3):>8.1f}x", flush=True)
+    if args.counterfactual:
+        print(f"\ncounterfactual layout (B={args.counterfactual} envs x (1 + N) worlds, packed, "
+              f"noiseless): CPU ms per world")
+        for n in args.n:
+            if n > 200:
+                continue
+            cpu = bench_counterfactual(n, args.counterfactual, max(2, args.steps // 3), params)
+            print(f"  N={n:<4} one at a time {cpu[False] * 1e3:7.3f}   lock-step {cpu[True] * 1e3:7.3f}"
+                  f"   ({cpu[False] / cpu[True]:.2f}x less CPU)", flush=True)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory: {peak_mb:.0f} MiB")
 
