@@ -44,19 +44,20 @@ def _kernel(r2, sigma2, eps12, fmax):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _rotate(cth, sth, i, dth):
-    """Turn the cached heading vector of robot i by dth (avoids two trig calls per substep).
-
-    For |dth| < 0.01 the Taylor terms below are exact to double precision; larger turns (rare,
-    and only with noise) use the trig functions.
-    """
+def _turn_cs(dth):
+    """(cos dth, sin dth) of a turn increment: Taylor terms, exact to double precision, for
+    |dth| < 0.01 (every noiseless substep), the trig functions otherwise."""
     if abs(dth) < 0.01:
         d2 = dth * dth
-        cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0 - d2 / 720.0))
-        sd = dth * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0 - d2 / 5040.0)))
-    else:
-        cd = math.cos(dth)
-        sd = math.sin(dth)
+        return (1.0 - d2 * (0.5 - d2 * (1.0 / 24.0 - d2 / 720.0)),
+                dth * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0 - d2 / 5040.0))))
+    return math.cos(dth), math.sin(dth)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _rotate(cth, sth, i, dth):
+    """Turn the cached heading vector of robot i by dth (avoids two trig calls per substep)."""
+    cd, sd = _turn_cs(dth)
     c = cth[i]
     s = sth[i]
     cth[i] = c * cd - s * sd
@@ -225,34 +226,133 @@ def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0, phi):
     return u
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _constants(prm, n_beads):
+    """The derived constants of one action, shared by this kernel and the lock-step one (their
+    results are identical only while they compute these identically)."""
+    dt = prm[P_DT]
+    zeta = prm[P_ZETA]
+    sigma = prm[P_SIGMA]
+    d = prm[P_D]
+    rm, rr, rrs, sv, rturn = prm[P_RM], prm[P_RR], prm[P_RRS], prm[P_SV], prm[P_RTURN]
+    stop_d2 = prm[P_STOPD] * prm[P_STOPD]
+    stop_a = prm[P_STOPA]
+    skin = prm[P_SKIN]
+    rod_len = d * (n_beads - 1)
+    return (dt, zeta, 1.0 / zeta, dt / zeta,  # dt / zeta: mobility times dt (no divisions later)
+            sigma, sigma * sigma, prm[P_FMAX], prm[P_EPS12], d, prm[P_MUT], prm[P_MUF], rm, rr,
+            rrs,
+            math.sqrt(rm * rm + sv * sv),  # noise along the heading, forward
+            math.sqrt(rm * rm + sv * sv + rturn * rturn),  # ... turning
+            math.sqrt(rm * rm + rturn * rturn),  # across the heading, turning
+            stop_d2, stop_a, math.isfinite(stop_d2) or math.isfinite(stop_a),
+            (sigma + skin) * (sigma + skin), 0.25 * skin * skin, 0.5 * (n_beads - 1), rod_len,
+            0.5 * rod_len + sigma)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _drive_force(active, present, a, c, s, noisy, n1, n2, n3, zeta, v_fwd, v_turn, omega, rm,
+                 rr, rrs, s_par_fwd, s_par_turn, s_perp_turn):
+    """Force and turning rate of one robot's drive and noise (MODEL.md §2.3 steps 1 and 5):
+    (fx, fy, omega). Heading (c, s); n1..n3 its three draws (ignored when not noisy)."""
+    if not active:
+        if noisy and present:
+            return zeta * rm * n1, zeta * rm * n2, rrs * n3
+        return 0.0, 0.0, 0.0
+    v = v_fwd if a == 1 else v_turn
+    om = 0.0
+    if noisy:
+        # rm*xi + sv*xi' along the heading == one draw per heading-frame axis
+        sp = s_par_fwd if a == 1 else s_par_turn
+        sq = rm if a == 1 else s_perp_turn
+        fx = zeta * ((v + sp * n1) * c - sq * n2 * s)
+        fy = zeta * ((v + sp * n1) * s + sq * n2 * c)
+        om = rr * n3
+    else:
+        fx = zeta * v * c
+        fy = zeta * v * s
+    if a == 2:
+        om += omega
+    elif a == 3:
+        om -= omega
+    return fx, fy, om
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _rod_obstacle(X, Y, ex, ey, ox, oy, sigma, sigma2, lim, d, n_beads, eps12, fmax):
+    """Force (fx, fy) and torque about the rod centre of one obstacle point on one rod (centre
+    X, Y, axis (ex, ey)), summed over the beads in range (full kernel force), and the number of
+    capped contacts."""
+    px = ox - X
+    py = oy - Y
+    t = px * ex + py * ey
+    h = -px * ey + py * ex
+    fx = fy = tq = 0.0
+    capped = 0
+    if abs(h) >= sigma or abs(t) >= lim:
+        return fx, fy, tq, capped
+    c_beads = 0.5 * (n_beads - 1)
+    lo, hi = _bead_range(t, math.sqrt(sigma2 - h * h), d, n_beads)
+    for j in range(lo, hi + 1):
+        sj = (j - c_beads) * d
+        sx = X + sj * ex - ox
+        sy = Y + sj * ey - oy
+        r2 = sx * sx + sy * sy
+        if r2 < sigma2:
+            g, cp = _kernel(r2, sigma2, eps12, fmax)
+            capped += cp
+            fx += g * sx
+            fy += g * sy
+            tq += sj * (ex * g * sy - ey * g * sx)
+    return fx, fy, tq, capped
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _rod_rod(xa, ya, ca, sa_, xb, yb, cb, sb_, sigma, sigma2, lim, rod_len, d, n_beads, eps12,
+             fmax):
+    """Bead-bead forces between rods a and b (full kernel): (fx, fy) on rod b (rod a gets the
+    opposite), the torques on a and b about their centres, and the capped count."""
+    fx = fy = ta = tb = 0.0
+    capped = 0
+    dcx = xb - xa
+    dcy = yb - ya
+    if dcx * dcx + dcy * dcy >= (rod_len + sigma) * (rod_len + sigma):
+        return fx, fy, ta, tb, capped
+    c_beads = 0.5 * (n_beads - 1)
+    for ja in range(n_beads):
+        s_a = (ja - c_beads) * d
+        bax = xa + s_a * ca
+        bay = ya + s_a * sa_
+        px = bax - xb
+        py = bay - yb
+        t = px * cb + py * sb_
+        h = -px * sb_ + py * cb
+        if abs(h) >= sigma or abs(t) >= lim:
+            continue
+        lo, hi = _bead_range(t, math.sqrt(sigma2 - h * h), d, n_beads)
+        for jb in range(lo, hi + 1):
+            s_b = (jb - c_beads) * d
+            sx = xb + s_b * cb - bax
+            sy = yb + s_b * sb_ - bay
+            r2 = sx * sx + sy * sy
+            if r2 < sigma2:
+                g, cp = _kernel(r2, sigma2, eps12, fmax)
+                capped += cp
+                fx += g * sx
+                fy += g * sy
+                ta += s_a * (ca * g * sy - sa_ * g * sx)
+                tb += s_b * (cb * g * sy - sb_ * g * sx)
+    return fx, fy, ta, tb, capped
+
+
 @njit(cache=True, error_model="numpy")
 def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, check_every):
     """Advance one world in place by one action. pos (N, 3), rod (R, 3). Returns capped count."""
     n = pos.shape[0]
     n_rod = rod.shape[0]
-    dt = prm[P_DT]
-    zeta = prm[P_ZETA]
-    inv_zeta = 1.0 / zeta
-    dt_zeta = dt / zeta  # robot mobility times dt (multiplications: divisions are slow)
-    sigma = prm[P_SIGMA]
-    sigma2 = sigma * sigma
-    fmax = prm[P_FMAX]
-    eps12 = prm[P_EPS12]
-    d = prm[P_D]
-    mu_t = prm[P_MUT]
-    mu_f = prm[P_MUF]
-    rm, rr, rrs, sv, rturn = prm[P_RM], prm[P_RR], prm[P_RRS], prm[P_SV], prm[P_RTURN]
-    s_par_fwd = math.sqrt(rm * rm + sv * sv)
-    s_par_turn = math.sqrt(rm * rm + sv * sv + rturn * rturn)
-    s_perp_turn = math.sqrt(rm * rm + rturn * rturn)
-    stop_d2 = prm[P_STOPD] * prm[P_STOPD]
-    stop_a = prm[P_STOPA]
-    use_stop = math.isfinite(stop_d2) or math.isfinite(stop_a)
-    skin = prm[P_SKIN]
-    rc2 = (sigma + skin) * (sigma + skin)
-    half_skin2 = 0.25 * skin * skin
-    c_beads = 0.5 * (n_beads - 1)
-    rod_len = d * (n_beads - 1)
+    (dt, zeta, inv_zeta, dt_zeta, sigma, sigma2, fmax, eps12, d, mu_t, mu_f, rm, rr, rrs,
+     s_par_fwd, s_par_turn, s_perp_turn, stop_d2, stop_a, use_stop, rc2, half_skin2, c_beads,
+     rod_len, lim) = _constants(prm, n_beads)
 
     x = pos[:, 0].copy()
     y = pos[:, 1].copy()
@@ -316,37 +416,13 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
         if noisy:
             fill_normals(state, nz, 3 * n)
         for i in range(n):
-            fx[i] = 0.0
-            fy[i] = 0.0
-            om[i] = 0.0
-            if noisy:
-                n1 = nz[3 * i]
-                n2 = nz[3 * i + 1]
-                n3 = nz[3 * i + 2]
-            if not active[i]:
-                if noisy and pres[i]:
-                    fx[i] = zeta * rm * n1
-                    fy[i] = zeta * rm * n2
-                    om[i] = rrs * n3
-                continue
-            a = act[i]
-            c = cth[i]
-            s = sth[i]
-            v = prm[P_VF] if a == 1 else prm[P_VT]
-            if noisy:
-                # rm*xi + sv*xi' along the heading == one draw per heading-frame axis
-                sp = s_par_fwd if a == 1 else s_par_turn
-                sq = rm if a == 1 else s_perp_turn
-                fx[i] = zeta * ((v + sp * n1) * c - sq * n2 * s)
-                fy[i] = zeta * ((v + sp * n1) * s + sq * n2 * c)
-                om[i] = rr * n3
-            else:
-                fx[i] = zeta * v * c
-                fy[i] = zeta * v * s
-            if a == 2:
-                om[i] += prm[P_OMEGA]
-            elif a == 3:
-                om[i] -= prm[P_OMEGA]
+            n1 = nz[3 * i] if noisy else 0.0
+            n2 = nz[3 * i + 1] if noisy else 0.0
+            n3 = nz[3 * i + 2] if noisy else 0.0
+            fx[i], fy[i], om[i] = _drive_force(active[i], pres[i], act[i], cth[i], sth[i], noisy,
+                                               n1, n2, n3, zeta, prm[P_VF], prm[P_VT],
+                                               prm[P_OMEGA], rm, rr, rrs, s_par_fwd, s_par_turn,
+                                               s_perp_turn)
         # 2. robot-obstacle
         if k_obst > 0:
             for i in range(n):
@@ -399,7 +475,7 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                 py = y[i] - rod[r, 1]
                 t = px * ex + py * ey
                 h = -px * ey + py * ex
-                if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
+                if abs(h) >= sigma or abs(t) >= lim:
                     continue
                 h2 = h * h
                 lo, hi = _bead_range(t, math.sqrt(sigma2 - h2), d, n_beads)
@@ -433,60 +509,27 @@ def _simulate_world(pos, rod, act, pres, obst, key, noisy, prm, n_sub, n_beads, 
                 trq[r] += torque
         # 6. rod-obstacle (full kernel force)
         for r in range(n_rod):
-            ex, ey = ce[r], se[r]
             for k in range(k_obst):
-                px = obst[k, 0] - rod[r, 0]
-                py = obst[k, 1] - rod[r, 1]
-                t = px * ex + py * ey
-                h = -px * ey + py * ex
-                if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
-                    continue
-                half = math.sqrt(sigma2 - h * h)
-                lo, hi = _bead_range(t, half, d, n_beads)
-                for j in range(lo, hi + 1):
-                    sj = (j - c_beads) * d
-                    sx = rod[r, 0] + sj * ex - obst[k, 0]
-                    sy = rod[r, 1] + sj * ey - obst[k, 1]
-                    r2 = sx * sx + sy * sy
-                    if r2 < sigma2:
-                        g, cp = _kernel(r2, sigma2, eps12, fmax)
-                        capped += cp
-                        frx[r] += g * sx
-                        fry[r] += g * sy
-                        trq[r] += sj * (ex * g * sy - ey * g * sx)
+                gx, gy, tq, cp = _rod_obstacle(rod[r, 0], rod[r, 1], ce[r], se[r], obst[k, 0],
+                                               obst[k, 1], sigma, sigma2, lim, d, n_beads, eps12,
+                                               fmax)
+                capped += cp
+                frx[r] += gx
+                fry[r] += gy
+                trq[r] += tq
         # 6b. rod-rod (bead-bead, full kernel force, both rods move)
         for ra in range(n_rod):
             for rb in range(ra + 1, n_rod):
-                dcx = rod[rb, 0] - rod[ra, 0]
-                dcy = rod[rb, 1] - rod[ra, 1]
-                if dcx * dcx + dcy * dcy >= (rod_len + sigma) * (rod_len + sigma):
-                    continue
-                for ja in range(n_beads):
-                    sa = (ja - c_beads) * d
-                    bax = rod[ra, 0] + sa * ce[ra]
-                    bay = rod[ra, 1] + sa * se[ra]
-                    px = bax - rod[rb, 0]
-                    py = bay - rod[rb, 1]
-                    t = px * ce[rb] + py * se[rb]
-                    h = -px * se[rb] + py * ce[rb]
-                    if abs(h) >= sigma or abs(t) >= 0.5 * rod_len + sigma:
-                        continue
-                    half = math.sqrt(sigma2 - h * h)
-                    lo, hi = _bead_range(t, half, d, n_beads)
-                    for jb in range(lo, hi + 1):
-                        sb = (jb - c_beads) * d
-                        sx = rod[rb, 0] + sb * ce[rb] - bax
-                        sy = rod[rb, 1] + sb * se[rb] - bay
-                        r2 = sx * sx + sy * sy
-                        if r2 < sigma2:
-                            g, cp = _kernel(r2, sigma2, eps12, fmax)
-                            capped += cp
-                            frx[ra] -= g * sx
-                            fry[ra] -= g * sy
-                            trq[ra] -= sa * (ce[ra] * g * sy - se[ra] * g * sx)
-                            frx[rb] += g * sx
-                            fry[rb] += g * sy
-                            trq[rb] += sb * (ce[rb] * g * sy - se[rb] * g * sx)
+                gx, gy, ta, tb, cp = _rod_rod(rod[ra, 0], rod[ra, 1], ce[ra], se[ra], rod[rb, 0],
+                                              rod[rb, 1], ce[rb], se[rb], sigma, sigma2, lim,
+                                              rod_len, d, n_beads, eps12, fmax)
+                capped += cp
+                frx[ra] -= gx
+                fry[ra] -= gy
+                trq[ra] -= ta
+                frx[rb] += gx
+                fry[rb] += gy
+                trq[rb] += tb
         # 8. Coulomb friction along each rod: exact fixed point of the authors' iteration
         if mu_f > 0.0:
             for r in range(n_rod):

@@ -24,31 +24,20 @@ from numba import njit, prange
 from swarm_rl.envs.kernels import (
     _NBR_CAP,
     _OBS_CAP,
-    P_D,
-    P_DT,
-    P_EPS12,
-    P_FMAX,
-    P_MUF,
-    P_MUT,
-    P_RCAP2,
     P_OMEGA,
-    P_RM,
-    P_RR,
-    P_RRS,
-    P_RTURN,
-    P_SIGMA,
-    P_SKIN,
-    P_STOPA,
-    P_STOPD,
-    P_SV,
+    P_RCAP2,
     P_VF,
     P_VT,
-    P_ZETA,
     P_ZPAR,
     P_ZPERP,
     P_ZROT,
     _bead_range,
+    _constants,
+    _drive_force,
+    _rod_obstacle,
+    _rod_rod,
     _simulate_world,
+    _turn_cs,
 )
 from swarm_rl.envs.noise import fill_normals, seed_state
 
@@ -80,6 +69,19 @@ def _kernel_masked(r2, inside, sigma2, eps12, fmax):
     return g, cp
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _near_in_a_lane(x, y, i, pres, bx, by, m, j_pres, rc2):
+    """Whether robot i is within sqrt(rc2) of point m of (bx, by) in some lane where i is present
+    (and, for j_pres >= 0, robot j_pres too)."""
+    for k in range(x.shape[1]):
+        if pres[i, k] and (j_pres < 0 or pres[j_pres, k]):
+            dx = bx[m, k] - x[i, k]
+            dy = by[m, k] - y[i, k]
+            if dx * dx + dy * dy < rc2:
+                return True
+    return False
+
+
 @njit(cache=True, error_model="numpy")
 def _build_union_lists(x, y, pres, ox, oy, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx, mark):
     """Verlet lists of the group: pair (i, j > i) listed if it is within sqrt(rc2) in any lane
@@ -94,15 +96,7 @@ def _build_union_lists(x, y, pres, ox, oy, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_i
         for i in range(n):
             nbr_ptr[i] = count
             for j in range(i + 1, n):
-                near = False
-                for k in range(n_l):
-                    if pres[i, k] and pres[j, k]:
-                        dx = x[j, k] - x[i, k]
-                        dy = y[j, k] - y[i, k]
-                        if dx * dx + dy * dy < rc2:
-                            near = True
-                            break
-                if near:
+                if _near_in_a_lane(x, y, i, pres, x, y, j, j, rc2):
                     if count >= nbr_idx.shape[0]:
                         over_r = True
                         break
@@ -171,15 +165,7 @@ def _build_union_lists(x, y, pres, ox, oy, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_i
         if over_o:
             continue
         for m in range(k_obst):
-            near = False
-            for k in range(n_l):
-                if pres[i, k]:
-                    dx = ox[m, k] - x[i, k]
-                    dy = oy[m, k] - y[i, k]
-                    if dx * dx + dy * dy < rc2:
-                        near = True
-                        break
-            if near:
+            if _near_in_a_lane(x, y, i, pres, ox, oy, m, -1, rc2):
                 if count >= obs_idx.shape[0]:
                     over_o = True
                     break
@@ -223,14 +209,7 @@ def _drive(active, acts, zeta, v_fwd, v_turn, omega, dt, vz, omz, dthz, cdz, sdz
 def _turn_factors(dth, cd, sd, i, n_l):
     """cos/sin of a heading increment exactly as :func:`kernels._rotate` evaluates them."""
     for k in range(n_l):
-        d = dth[i, k]
-        if abs(d) < 0.01:
-            d2 = d * d
-            cd[i, k] = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0 - d2 / 720.0))
-            sd[i, k] = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0 - d2 / 5040.0)))
-        else:
-            cd[i, k] = math.cos(d)
-            sd[i, k] = math.sin(d)
+        cd[i, k], sd[i, k] = _turn_cs(dth[i, k])
 
 
 @njit(cache=True, error_model="numpy")
@@ -243,30 +222,9 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
     n_l = -(-n_w // LANE_BLOCK) * LANE_BLOCK  # padded lanes: absent robots, no forces
     n_rod = rod.shape[1]
     k_obst = obst.shape[1]
-    dt = prm[P_DT]
-    zeta = prm[P_ZETA]
-    inv_zeta = 1.0 / zeta
-    dt_zeta = dt / zeta  # robot mobility times dt (multiplications: divisions are slow)
-    sigma = prm[P_SIGMA]
-    sigma2 = sigma * sigma
-    fmax = prm[P_FMAX]
-    eps12 = prm[P_EPS12]
-    d = prm[P_D]
-    mu_t = prm[P_MUT]
-    mu_f = prm[P_MUF]
-    rm, rr, rrs, sv, rturn = prm[P_RM], prm[P_RR], prm[P_RRS], prm[P_SV], prm[P_RTURN]
-    s_par_fwd = math.sqrt(rm * rm + sv * sv)
-    s_par_turn = math.sqrt(rm * rm + sv * sv + rturn * rturn)
-    s_perp_turn = math.sqrt(rm * rm + rturn * rturn)
-    stop_d2 = prm[P_STOPD] * prm[P_STOPD]
-    stop_a = prm[P_STOPA]
-    use_stop = math.isfinite(stop_d2) or math.isfinite(stop_a)
-    skin = prm[P_SKIN]
-    rc2 = (sigma + skin) * (sigma + skin)
-    half_skin2 = 0.25 * skin * skin
-    c_beads = 0.5 * (n_beads - 1)
-    rod_len = d * (n_beads - 1)
-    lim = 0.5 * rod_len + sigma
+    (dt, zeta, inv_zeta, dt_zeta, sigma, sigma2, fmax, eps12, d, mu_t, mu_f, rm, rr, rrs,
+     s_par_fwd, s_par_turn, s_perp_turn, stop_d2, stop_a, use_stop, rc2, half_skin2, c_beads,
+     rod_len, lim) = _constants(prm, n_beads)
     rcap2 = prm[P_RCAP2]
 
     # State, robot-major with lanes innermost: (N, L) and (R, L).
@@ -357,16 +315,11 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
     xb = x.copy()
     yb = y.copy()
     # lane scratch
-    gx = np.empty(n_l)
-    gy = np.empty(n_l)
     okp = np.empty(n_l)
     gl = np.empty(n_l)
-    gl2 = np.empty(n_l)
-    loi = np.empty(n_l, dtype=np.int64)
     h2_bits_max = np.iinfo(np.int64).max
     bits1 = np.empty(1, dtype=np.int64)
     float1 = bits1.view(np.float64)
-    hii = np.empty(n_l, dtype=np.int64)
     inv_d = 1.0 / d
     keep_t = 1.0 - mu_t
     tl = np.empty(n_l)
@@ -376,7 +329,6 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
     okl = np.empty(n_l)
     acc_flat = np.empty(3 * n_l)
     acc = acc_flat.reshape((3, n_l))  # a view, made once: sums of g*(s_j - t), s_j*g and g
-    fnl = np.empty(n_l)
     capl = np.zeros(n_l, dtype=np.int64)
     states = np.empty((n_l, 4), dtype=np.uint64)
     nz = np.empty((n_l, 3 * n))
@@ -410,31 +362,10 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
                 fill_normals(states[k], nz[k], 3 * n)
             for k in range(n_l):
                 for i in range(n):
-                    fx[i, k] = 0.0
-                    fy[i, k] = 0.0
-                    om[i, k] = 0.0
-                    n1 = nz[k, 3 * i]
-                    n2 = nz[k, 3 * i + 1]
-                    n3 = nz[k, 3 * i + 2]
-                    if not active[i, k]:
-                        if pr[i, k]:
-                            fx[i, k] = zeta * rm * n1
-                            fy[i, k] = zeta * rm * n2
-                            om[i, k] = rrs * n3
-                        continue
-                    a = acts[i, k]
-                    c = cth[i, k]
-                    s = sth[i, k]
-                    v = prm[P_VF] if a == 1 else prm[P_VT]
-                    sp = s_par_fwd if a == 1 else s_par_turn
-                    sq = rm if a == 1 else s_perp_turn
-                    fx[i, k] = zeta * ((v + sp * n1) * c - sq * n2 * s)
-                    fy[i, k] = zeta * ((v + sp * n1) * s + sq * n2 * c)
-                    om[i, k] = rr * n3
-                    if a == 2:
-                        om[i, k] += prm[P_OMEGA]
-                    elif a == 3:
-                        om[i, k] -= prm[P_OMEGA]
+                    fx[i, k], fy[i, k], om[i, k] = _drive_force(
+                        active[i, k], pr[i, k], acts[i, k], cth[i, k], sth[i, k], True,
+                        nz[k, 3 * i], nz[k, 3 * i + 1], nz[k, 3 * i + 2], zeta, prm[P_VF],
+                        prm[P_VT], prm[P_OMEGA], rm, rr, rrs, s_par_fwd, s_par_turn, s_perp_turn)
         else:
             # noiseless: force zeta*v*(cos, sin) and turning rate, vz = zeta*v per robot and lane
             for i in range(n):
@@ -591,57 +522,27 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
         if k_obst > 0 or n_rod > 1:
             for k in range(n_l):
                 for r in range(n_rod):
-                    ex, ey = ce[r, k], se[r, k]
                     for m in range(k_obst):
-                        px = ox[m, k] - rx[r, k]
-                        py = oy[m, k] - ry[r, k]
-                        t = px * ex + py * ey
-                        h = -px * ey + py * ex
-                        if abs(h) >= sigma or abs(t) >= lim:
-                            continue
-                        lo, hi = _bead_range(t, math.sqrt(sigma2 - h * h), d, n_beads)
-                        for j in range(lo, hi + 1):
-                            sj = (j - c_beads) * d
-                            sx = rx[r, k] + sj * ex - ox[m, k]
-                            sy = ry[r, k] + sj * ey - oy[m, k]
-                            r2 = sx * sx + sy * sy
-                            if r2 < sigma2:
-                                g, cp = _kernel_masked(r2, True, sigma2, eps12, fmax)
-                                capl[k] += cp
-                                frx[r, k] += g * sx
-                                fry[r, k] += g * sy
-                                trq[r, k] += sj * (ex * g * sy - ey * g * sx)
+                        gx, gy, tq, cp = _rod_obstacle(rx[r, k], ry[r, k], ce[r, k], se[r, k],
+                                                       ox[m, k], oy[m, k], sigma, sigma2, lim, d,
+                                                       n_beads, eps12, fmax)
+                        capl[k] += cp
+                        frx[r, k] += gx
+                        fry[r, k] += gy
+                        trq[r, k] += tq
                 for ra in range(n_rod):
                     for rb in range(ra + 1, n_rod):
-                        dcx = rx[rb, k] - rx[ra, k]
-                        dcy = ry[rb, k] - ry[ra, k]
-                        if dcx * dcx + dcy * dcy >= (rod_len + sigma) * (rod_len + sigma):
-                            continue
-                        for ja in range(n_beads):
-                            sa = (ja - c_beads) * d
-                            bax = rx[ra, k] + sa * ce[ra, k]
-                            bay = ry[ra, k] + sa * se[ra, k]
-                            px = bax - rx[rb, k]
-                            py = bay - ry[rb, k]
-                            t = px * ce[rb, k] + py * se[rb, k]
-                            h = -px * se[rb, k] + py * ce[rb, k]
-                            if abs(h) >= sigma or abs(t) >= lim:
-                                continue
-                            lo, hi = _bead_range(t, math.sqrt(sigma2 - h * h), d, n_beads)
-                            for jb in range(lo, hi + 1):
-                                sb = (jb - c_beads) * d
-                                sx = rx[rb, k] + sb * ce[rb, k] - bax
-                                sy = ry[rb, k] + sb * se[rb, k] - bay
-                                r2 = sx * sx + sy * sy
-                                if r2 < sigma2:
-                                    g, cp = _kernel_masked(r2, True, sigma2, eps12, fmax)
-                                    capl[k] += cp
-                                    frx[ra, k] -= g * sx
-                                    fry[ra, k] -= g * sy
-                                    trq[ra, k] -= sa * (ce[ra, k] * g * sy - se[ra, k] * g * sx)
-                                    frx[rb, k] += g * sx
-                                    fry[rb, k] += g * sy
-                                    trq[rb, k] += sb * (ce[rb, k] * g * sy - se[rb, k] * g * sx)
+                        gx, gy, ta, tb, cp = _rod_rod(rx[ra, k], ry[ra, k], ce[ra, k], se[ra, k],
+                                                      rx[rb, k], ry[rb, k], ce[rb, k], se[rb, k],
+                                                      sigma, sigma2, lim, rod_len, d, n_beads,
+                                                      eps12, fmax)
+                        capl[k] += cp
+                        frx[ra, k] -= gx
+                        fry[ra, k] -= gy
+                        trq[ra, k] -= ta
+                        frx[rb, k] += gx
+                        fry[rb, k] += gy
+                        trq[rb, k] += tb
         # 8. Coulomb friction along each rod: kernels._solve_friction in every lane at once,
         #    dense over the robots touching in any lane (cap 0 and no sticking where a robot
         #    does not touch, which adds exact zeros); each lane runs its own iterations
