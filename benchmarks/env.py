@@ -1,6 +1,6 @@
 """Env overhead: SwarmEnv steps per second next to bare physics steps on the same states.
 
-    python benchmarks/env.py [--n 30 100] [--b 1 32] [--steps 5] [--rounds 8] [--task rotation]
+    python benchmarks/env.py [--n 30 100] [--b 1 32] [--steps 2] [--rounds 40] [--task rotation]
 
 Blocks of ``env.step`` + ``step_mdp`` (what a collector does, with uniformly random actions)
 alternate with blocks of bare ``physics.step`` calls on exactly the same pre-step states and
@@ -22,12 +22,13 @@ from swarm_rl.envs import make_env
 from swarm_rl.envs.physics import step
 
 
-def bench(task: str, n: int, b: int, steps: int, rounds: int = 4) -> tuple[float, float, float]:
+def bench(task: str, n: int, b: int, steps: int, rounds: int = 40) -> tuple[float, float, float]:
     """Seconds per env step and per bare physics step (both for all B worlds), and the median
     over rounds of each round's overhead (env - physics) / physics.
 
-    Alternating blocks: ``steps`` env steps (recording each pre-step state and action), then
+    Alternating blocks: ``steps`` env steps (keeping each step's input TensorDict), then
     ``steps`` bare physics steps on exactly those inputs; ``rounds`` times, after a warm-up.
+    Drawing the random actions (the policy's work) and reading back the inputs are not timed.
     A round's two blocks run seconds apart, so its ratio is robust to this shared machine's
     speed drifting between rounds (the ratio of the totals is not).
     """
@@ -38,20 +39,23 @@ def bench(task: str, n: int, b: int, steps: int, rounds: int = 4) -> tuple[float
     t_env = t_phys = 0.0
     ratios = []
     for r in range(rounds + 1):  # round 0 warms up (numba compilation, caches)
-        inputs = []
+        actions = torch.randint(0, 4, (steps, b, n), generator=gen)  # the "policy", not timed
+        seen = []
         t0 = time.perf_counter()
-        for _ in range(steps):
-            td.set((K.AGENTS, K.ACTION), torch.randint(0, 4, (b, n), generator=gen))
-            inputs.append((td[K.ROBOTS].numpy(), td[K.RODS].numpy(), td[K.AGENTS, K.ACTION].numpy()))
+        for a in actions:
+            td.set((K.AGENTS, K.ACTION), a)
+            seen.append(td)  # each step's input TensorDict, read back after the timed block
             td = step_mdp(env.step(td))
         t1 = time.perf_counter()
-        for robots, rods, actions in inputs:
-            step(robots, rods, actions, env.params, rng)
+        inputs = [(x[K.ROBOTS].numpy(), x[K.RODS].numpy(), x[K.AGENTS, K.ACTION].numpy()) for x in seen]
         t2 = time.perf_counter()
+        for robots, rods, acts in inputs:
+            step(robots, rods, acts, env.params, rng)
+        t3 = time.perf_counter()
         if r:
             t_env += t1 - t0
-            t_phys += t2 - t1
-            ratios.append((t1 - t0) / (t2 - t1) - 1.0)
+            t_phys += t3 - t2
+            ratios.append((t1 - t0) / (t3 - t2) - 1.0)
     return t_env / (steps * rounds), t_phys / (steps * rounds), float(np.median(ratios))
 
 
@@ -59,8 +63,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, nargs="+", default=[30, 100], help="robots per env")
     parser.add_argument("--b", type=int, nargs="+", default=[1, 32], help="envs per batch")
-    parser.add_argument("--steps", type=int, default=5, help="steps per timed block")
-    parser.add_argument("--rounds", type=int, default=8, help="timed blocks per case")
+    parser.add_argument("--steps", type=int, default=2, help="steps per timed block")
+    parser.add_argument("--rounds", type=int, default=40, help="timed blocks per case")
     parser.add_argument("--task", default="rotation", choices=["rotation", "transport", "multi_rod"])
     args = parser.parse_args()
     print(f"task={args.task}, torch threads={torch.get_num_threads()}")

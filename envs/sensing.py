@@ -68,13 +68,17 @@ cost about as much as the split saves. ``numba.set_num_threads(1)`` turns the sp
 
 @njit(cache=True, error_model="numpy")
 def _fast_bearing(lx, ly):
-    """atan2(ly, lx) in [-pi, pi] without a libm call (branch-free, so loops over it vectorise)."""
+    """atan2(ly, lx) in [-pi, pi] without a libm call (branch-free, so loops over it vectorise).
+
+    One division: with a = min / max of |lx|, |ly|, atan(a) = pi/4 + atan((a - 1) / (a + 1))
+    for a > tan(pi/8), and (a - 1) / (a + 1) = (min - max) / (min + max).
+    """
     ax = abs(lx)
     ay = abs(ly)
     big = max(max(ax, ay), 1e-300)
-    a = min(ax, ay) / big  # in [0, 1]
-    reduce = a > _TAN_PI_8
-    z = (a - 1.0) / (a + 1.0) if reduce else a  # atan(a) = pi/4 + atan((a-1)/(a+1))
+    small = min(ax, ay)
+    reduce = small > _TAN_PI_8 * big
+    z = (small - big if reduce else small) / (small + big if reduce else big)
     u = z * z
     p = _ATAN_C7
     p = p * u + _ATAN_C6
@@ -120,24 +124,9 @@ def _edge(k, cones, cone_angle):
     return -0.5 * cone_angle + cone_angle * k / cones
 
 
-@njit(cache=True, error_model="numpy")
-def _bin_block(acc, off, bins, inv_r, start, stop, sigma, hist, obj_x, obj_y, xi, yi, theta,
-               edges):
-    """Add objects start..stop-1 to the block at ``acc[off:]`` from their pass-1 ``bins``.
-
-    bins[q] < K: the whole weight min(sigma / r, 1) goes to that cone; K: not seen; K + 1: on or
-    near an edge or the +-pi seam, so the exact rule decides. ``hist`` is (K + 1,) scratch.
-    """
-    cones = edges.shape[0] - 1
-    hist[:] = 0.0
-    for q in range(start, stop):
-        b = bins[q]
-        if b == cones + 1:  # rare (~1e-3 of objects): the exact rule into hist[:K]
-            _add_object(hist, 0, obj_x[q] - xi, obj_y[q] - yi, theta, sigma, edges)
-        else:
-            hist[b] += min(sigma * inv_r[q], 1.0)
-    for k in range(cones):
-        acc[off + k] += hist[k]
+_LANES = 4
+"""Interleaved partial histograms in pass 2 of :func:`_observe_rows`: consecutive objects (mostly
+in the same cone) add to different memory cells, so the adds do not wait on each other."""
 
 
 @njit(cache=True, error_model="numpy")
@@ -151,25 +140,54 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, team, n_rods, n_beads, 
     Per observer, pass 1 finds the cone of every object in a branch-free loop that vectorises:
     an object whose interval [alpha - w, alpha + w] provably lies inside one cone, away from the
     +-pi seam, has overlap / 2w = 1 there, which needs only the bound w <= PART_SIZE / (2 r)
-    (atan x <= x) and a bearing good to _BEARING_EPS. Pass 2 sums the weights block by block
-    in float64 and stores them in ``out``'s dtype.
+    (atan x <= x) and a bearing good to _BEARING_EPS; the same loop computes each object's
+    weight min(sigma / r, 1). Its bin is that cone, K (not seen) or K + 1 (on or near an edge or
+    the +-pi seam: the exact rule decides). Pass 1 skips the rods of other teams and, with cones
+    spanning at most pi, a rod or target wholly behind the observer. Pass 2 sums the weights segment by segment (the
+    robots, each rod, the target, the obstacles) in float64 into the segment's block and stores
+    them in ``out``'s dtype. One flat function: helper calls taking arrays cost more than the
+    sums (numba's reference counting).
     """
     n = robots.shape[1]
     n_obj = obj_x.shape[1]
     width = out.shape[2]
     half = 0.5 * cone_angle
     inv_dc = cones / cone_angle
+    dc = cone_angle / cones  # cone k is [k dc - half, (k + 1) dc - half], to rounding, which
+    # the margin's _BEARING_EPS covers many times over
     top = cones - 1.0
     seen_not_binned = cones + 1.0
     margin_per_inv_r = 0.5 * PART_SIZE * (1.0 + 1e-12)  # the factor covers rounding of atan
     edges = np.empty(cones + 1)
     for k in range(cones + 1):
         edges[k] = _edge(float(k), cones, cone_angle)
-    rods_end = n + n_rods * n_beads
-    target_end = rods_end + n_target
-    inv_r = np.empty(n_obj)  # scratch once per call, not per observer
+    # segments: (first object, end, block offset, sigma of the exact rule, rod or -1)
+    n_seg = 1 + n_rods + (n_target > 0) + (width >= (3 + (n_target > 0)) * cones)
+    seg_lo = np.empty(n_seg, np.int64)
+    seg_hi = np.empty(n_seg, np.int64)
+    seg_off = np.empty(n_seg, np.int64)
+    seg_rod = np.full(n_seg, -1, np.int64)
+    seg_sigma = np.full(n_seg, sigma_bead)
+    seg_lo[0], seg_hi[0], seg_off[0], seg_sigma[0] = 0, n, 0, ROBOT_SIGMA_UM
+    for rr in range(n_rods):
+        seg_lo[1 + rr] = n + rr * n_beads
+        seg_hi[1 + rr] = n + (rr + 1) * n_beads
+        seg_off[1 + rr] = cones
+        seg_rod[1 + rr] = rr
+    sg = 1 + n_rods
+    if n_target > 0:
+        seg_lo[sg], seg_hi[sg], seg_off[sg] = n + n_rods * n_beads, n + n_rods * n_beads + n_target, 2 * cones
+        sg += 1
+    has_obstacles = sg < n_seg
+    if has_obstacles:
+        seg_lo[sg], seg_hi[sg], seg_off[sg] = n + n_rods * n_beads + n_target, n_obj, width - cones
+    skip = np.zeros(n_seg, np.bool_)
+    behind = -1.1 * PART_SIZE
+    weight = np.empty(n_obj)  # scratch once per call, not per observer
     bins = np.empty(n_obj, np.int64)
-    hist = np.empty(cones + 1)
+    stride = cones + 2
+    hist = np.empty(_LANES * stride)
+    exact = np.empty(cones)
     acc = np.empty(width)
     for idx in range(lo, hi):
         wi = idx // n
@@ -181,41 +199,62 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, team, n_rods, n_beads, 
         th = robots[wi, i, 2]
         c = math.cos(th)
         s = math.sin(th)
-        ox = obj_x[wi]
-        oy = obj_y[wi]
-        for q in range(n_obj):  # pass 1; (c dx + s dy, c dy - s dx) is the observer's frame
-            dx = ox[q] - xi
-            dy = oy[q] - yi
-            inv = 1.0 / (math.sqrt(dx * dx + dy * dy) + 1e-10)
-            a = _fast_bearing(c * dx + s * dy, c * dy - s * dx)
-            margin = margin_per_inv_r * inv + _BEARING_EPS
-            kf = math.floor((a + half) * inv_dc)
-            kf = 0.0 if kf < 0.0 else (top if kf > top else kf)
-            inside = ((a - margin >= _edge(kf, cones, cone_angle))
-                      & (a + margin <= _edge(kf + 1.0, cones, cone_angle))
-                      & (abs(a) + margin < math.pi))
-            seen = abs(a) < half + margin
-            bins[q] = int(kf if inside else (seen_not_binned if seen else float(cones)))
-            inv_r[q] = inv
+        own = team[wi, i]
+        for sg in range(n_seg):  # pass 1, segment by segment
+            skip[sg] = seg_rod[sg] >= 0 and own >= 0 and own != seg_rod[sg]  # another team's rod
+            if sg > 0 and sg < n_seg - has_obstacles and half <= 0.5 * math.pi:
+                # a segment of points on a line (rod, target) that lies wholly behind the
+                # observer, local x <= -PART_SIZE, has every |alpha| >= pi/2 + 2 w: unseen
+                first = seg_lo[sg]
+                last = seg_hi[sg] - 1
+                skip[sg] |= ((c * (obj_x[wi, first] - xi) + s * (obj_y[wi, first] - yi) < behind)
+                             & (c * (obj_x[wi, last] - xi) + s * (obj_y[wi, last] - yi) < behind))
+            if skip[sg]:
+                continue
+            for q in range(seg_lo[sg], seg_hi[sg]):  # (c dx + s dy, c dy - s dx): observer frame
+                dx = obj_x[wi, q] - xi
+                dy = obj_y[wi, q] - yi
+                inv = 1.0 / (math.sqrt(dx * dx + dy * dy) + 1e-10)
+                a = _fast_bearing(c * dx + s * dy, c * dy - s * dx)
+                margin = margin_per_inv_r * inv + _BEARING_EPS
+                kf = math.floor((a + half) * inv_dc)
+                kf = 0.0 if kf < 0.0 else (top if kf > top else kf)
+                low = kf * dc - half
+                inside = ((a - margin >= low) & (a + margin <= low + dc)
+                          & (abs(a) + margin < math.pi))
+                seen = abs(a) < half + margin
+                bins[q] = int(kf if inside else (seen_not_binned if seen else float(cones)))
+                weight[q] = min((ROBOT_SIGMA_UM if q < n else sigma_bead) * inv, 1.0)
         for j in range(n):  # the robots block sees present robots j != i only
             if j == i or not present[wi, j]:
                 bins[j] = cones
-        acc[:] = 0.0
-        _bin_block(acc, 0, bins, inv_r, 0, n, ROBOT_SIGMA_UM, hist, ox, oy, xi, yi, th, edges)
-        own = team[wi, i]
-        for rr in range(n_rods):
-            if own < 0 or own == rr:
-                start = n + rr * n_beads
-                _bin_block(acc, cones, bins, inv_r, start, start + n_beads, sigma_bead, hist,
-                           ox, oy, xi, yi, th, edges)
-        off = 2 * cones
-        if n_target > 0:
-            _bin_block(acc, off, bins, inv_r, rods_end, target_end, sigma_bead, hist, ox, oy,
-                       xi, yi, th, edges)
-            off += cones
-        if off < width:
-            _bin_block(acc, off, bins, inv_r, target_end, n_obj, sigma_bead, hist, ox, oy, xi,
-                       yi, th, edges)
+        for k in range(width):
+            acc[k] = 0.0
+        for sg in range(n_seg):  # pass 2
+            if skip[sg]:
+                continue
+            for k in range(_LANES * stride):
+                hist[k] = 0.0
+            for q in range(seg_lo[sg], seg_hi[sg]):
+                hist[(q & (_LANES - 1)) * stride + bins[q]] += weight[q]
+            off = seg_off[sg]
+            rare = 0.0  # weights are > 0: a nonzero K + 1 cell means an object for the exact rule
+            for lane in range(_LANES):
+                rare += hist[lane * stride + cones + 1]
+            if rare > 0.0:  # ~1e-3 of objects
+                for k in range(cones):
+                    exact[k] = 0.0
+                for q in range(seg_lo[sg], seg_hi[sg]):
+                    if bins[q] == cones + 1:
+                        _add_object(exact, 0, obj_x[wi, q] - xi, obj_y[wi, q] - yi, th,
+                                    seg_sigma[sg], edges)
+                for k in range(cones):
+                    acc[off + k] += exact[k]
+            for k in range(cones):
+                total = hist[k]
+                for lane in range(1, _LANES):
+                    total += hist[lane * stride + k]
+                acc[off + k] += total
         for k in range(width):
             out[wi, i, k] = acc[k]
 
@@ -229,6 +268,39 @@ def _observe_parallel(n_chunks, robots, present, obj_x, obj_y, team, n_rods, n_b
         _observe_rows(chunk * total // n_chunks, (chunk + 1) * total // n_chunks, robots, present,
                       obj_x, obj_y, team, n_rods, n_beads, n_target, cones, cone_angle,
                       sigma_bead, out)
+
+
+@njit(cache=True, error_model="numpy")
+def _object_table(robots, rods, target, obstacles, spacing, n_beads):
+    """(obj_x, obj_y), each (W, P): per world the robots, the rods' beads (rod by rod), the
+    target's virtual points (target (W, 3) or (W, 0)) and the obstacles (W, K, 2), the object
+    order of :func:`_observe_rows`; beads as :func:`rod_beads` places them."""
+    n_worlds, n = robots.shape[0], robots.shape[1]
+    n_rods = rods.shape[1]
+    n_target = n_beads if target.shape[1] == 3 else 0
+    n_obj = n + n_rods * n_beads + n_target + obstacles.shape[1]
+    obj_x = np.empty((n_worlds, n_obj))
+    obj_y = np.empty((n_worlds, n_obj))
+    c_beads = 0.5 * (n_beads - 1)
+    for wi in range(n_worlds):
+        for i in range(n):
+            obj_x[wi, i] = robots[wi, i, 0]
+            obj_y[wi, i] = robots[wi, i, 1]
+        q = n
+        for rr in range(n_rods + (n_target > 0)):
+            pose = rods[wi, rr] if rr < n_rods else target[wi]
+            ex = math.cos(pose[2])
+            ey = math.sin(pose[2])
+            for j in range(n_beads):
+                off = (j - c_beads) * spacing
+                obj_x[wi, q] = pose[0] + off * ex
+                obj_y[wi, q] = pose[1] + off * ey
+                q += 1
+        for k in range(obstacles.shape[1]):
+            obj_x[wi, q] = obstacles[wi, k, 0]
+            obj_y[wi, q] = obstacles[wi, k, 1]
+            q += 1
+    return obj_x, obj_y
 
 
 @njit(cache=True, error_model="numpy")
@@ -379,14 +451,14 @@ def _team_array(team, n_worlds, n, n_rods):
     return np.ascontiguousarray(np.broadcast_to(team, (n_worlds, n)), dtype=np.int64)
 
 
-def _target_points(target, n_worlds, spacing, n_beads):
-    """(W, n_beads, 2) virtual points of the target segment, or (W, 0, 2) if target is None."""
+def _target_array(target, n_worlds):
+    """target as a contiguous (W, 3) float64 array (centre and angle), or (W, 0) if None."""
     if target is None:
-        return np.zeros((n_worlds, 0, 2))
+        return np.zeros((n_worlds, 0))
     target = _real_array("target", target, ("W", 3))
     _check_world_count("target", target, n_worlds)
     _check_finite("target", target)
-    return _segment_points(target, spacing, n_beads)
+    return target
 
 
 def _obstacle_points(obstacles, n_worlds):
@@ -461,17 +533,12 @@ def observe(robots, rods, *, cones: int, cone_angle: float, target=None, obstacl
     n_worlds, n = robots.shape[:2]
     present = _present_mask(present, robots)
     team = _team_array(team, n_worlds, n, rods.shape[1])
-    target_pts = _target_points(target, n_worlds, spacing, n_beads)  # (W, M or 0, 2)
-    obst_pts = _obstacle_points(obstacles, n_worlds)  # (W, K or 0, 2)
-    beads = _segment_points(rods, spacing, n_beads)  # (W, R, M, 2)
-    # all objects of a world as one list (robots, rod beads, target points, obstacles), SoA
-    objects = np.concatenate([robots[..., :2], beads.reshape(n_worlds, -1, 2), target_pts,
-                              obst_pts], axis=1)  # (W, P, 2)
-    obj_x = np.ascontiguousarray(objects[..., 0])
-    obj_y = np.ascontiguousarray(objects[..., 1])
     blocks = 2 + (target is not None) + (obstacles is not None)
+    target = _target_array(target, n_worlds)  # (W, 3) or (W, 0)
+    obst_pts = _obstacle_points(obstacles, n_worlds)  # (W, K or 0, 2)
+    obj_x, obj_y = _object_table(robots, rods, target, obst_pts, spacing, n_beads)
     obs = np.zeros((n_worlds, n, blocks * cones), dtype=np.float32)
-    args = (robots, present, obj_x, obj_y, team, rods.shape[1], n_beads, target_pts.shape[1],
+    args = (robots, present, obj_x, obj_y, team, rods.shape[1], n_beads, n_beads * (target.shape[1] > 0),
             int(cones), float(cone_angle), spacing, obs)
     threads = numba.get_num_threads()
     if threads > 1 and n_worlds * n * obj_x.shape[1] >= _PARALLEL_MIN_PAIRS:

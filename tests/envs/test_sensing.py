@@ -200,6 +200,25 @@ def test_matches_the_oracle_on_and_near_cone_edges(cones, cone_angle):
     np.testing.assert_allclose(obs, want, rtol=1e-6, atol=1e-6)  # float32 output
 
 
+@pytest.mark.parametrize("cones,cone_angle", [(5, math.pi), (3, 1.0)])
+def test_a_rod_just_behind_the_observer_matches_the_oracle(cones, cone_angle):
+    # Robots facing -x at local x = -d of a nearly vertical rod and target: for d below PART_SIZE
+    # the edge beads are partly seen (|alpha| - pi/2 ~ d / r against w ~ 0.005 / r), above it the
+    # kernel skips the whole segment as behind the observer. Both must equal the oracle.
+    gaps = np.array([0.002, 0.004, 0.006, 0.0105, 0.0115, 0.02, 1.0, -0.004])
+    rods = np.array([[[0.0, 0.0, math.pi / 2 + 1e-5]]]).repeat(len(gaps), 0)
+    robots = np.zeros((len(gaps), 2, 3))
+    robots[:, 0] = np.stack([-gaps, np.full_like(gaps, 20.0), np.full_like(gaps, math.pi)], -1)
+    robots[:, 1] = [-30.0, -70.0, 0.0]
+    target = np.array([[0.0, 80.0, math.pi / 2]]).repeat(len(gaps), 0)
+    obs, _ = observe(robots, rods, cones=cones, cone_angle=cone_angle, target=target)
+    want, _ = _oracle(robots, rods, cones, cone_angle, target=target)
+    np.testing.assert_allclose(obs, want, rtol=1e-6, atol=1e-6)  # float32 output
+    if cone_angle == math.pi:
+        assert (want[:2, 0, cones:2 * cones].sum(-1) > 0).all()  # d < PART_SIZE / 2: partly seen
+        np.testing.assert_array_equal(want[2:7, 0, cones:], 0.0)  # unseen (skipped from 0.011)
+
+
 def test_large_swarm_matches_the_oracle_on_both_kernel_paths():
     rng = np.random.default_rng(5)
     robots, rods = _random_scene(rng, n_worlds=1, n=500, spread_um=150.0)
