@@ -253,16 +253,19 @@ class SwarmEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if not self._started:
             raise RuntimeError("SwarmEnv.step called before reset()")
-        actions = np.concatenate([tensordict.get((name, K.ACTION)).numpy() for name, _ in self._groups],
-                                 axis=1).astype(np.int64, copy=False)
+        if len(self._groups) == 1:
+            actions = tensordict.get((self._groups[0][0], K.ACTION)).numpy()
+        else:
+            actions = np.concatenate([tensordict.get((name, K.ACTION)).numpy()
+                                      for name, _ in self._groups], axis=1)
         overridden = np.zeros_like(self._present)
         if self.config.arena:
             actions, overridden = self._arena_override(actions)
-        applied = np.where(self._present, actions, 0)
-        overridden &= self._present
+            overridden &= self._present
+        applied = np.where(self._present, actions, 0)  # a new int64 array
         keys = None
         if self.config.noise:  # one 64-bit key per env from that env's own generator
-            keys = np.array([self._draw_key(rng) for rng in self._rngs], dtype=np.uint64)
+            keys = self._draw_keys()
         robots, rods = step(self._robots, self._rods, applied, self.params, None, self._present,
                             self._obstacles, noise_keys=keys)
         perf = self.task.performance(self._rods, rods, target=self._target, sense=self._sense)
@@ -276,13 +279,15 @@ class SwarmEnv(EnvBase):
         truncated = (self._steps >= self.config.max_steps)[:, None] & ~success
         return self._output(perf, applied, overridden, success, success, truncated)
 
-    @staticmethod
-    def _draw_key(rng: np.random.Generator) -> int:
-        """A nonzero 64-bit noise key (0 marks a noiseless step in ``noise_key``)."""
-        key = 0
-        while key == 0:
-            key = rng.bit_generator.random_raw()
-        return key
+    def _draw_keys(self) -> np.ndarray:
+        """(B,) uint64: a nonzero 64-bit noise key per env from its own generator (0 marks a
+        noiseless step in ``noise_key``; a zero draw is drawn again)."""
+        keys = np.fromiter((rng.bit_generator.random_raw() for rng in self._rngs), dtype=np.uint64,
+                           count=self.num_envs)
+        for i in np.flatnonzero(keys == 0):
+            while keys[i] == 0:
+                keys[i] = self._rngs[i].bit_generator.random_raw()
+        return keys
 
     def _arena_override(self, actions: np.ndarray):
         """Lab arena: robots within the margin of the field's edge (or outside) turn towards the
@@ -310,8 +315,8 @@ class SwarmEnv(EnvBase):
             obs = np.concatenate([obs, self._sense[:, self._team_rod, None].astype(np.float32)], -1)
         self._last_touch, self._last_overridden = touch, overridden
         robot_perf = perf if self._team_rod is None else perf[:, self._team_rod]  # (B, 1|N)
-        reward = np.broadcast_to(self.config.reward_scale * robot_perf, self._present.shape) * self._present
-        reward = torch.from_numpy(reward.astype(np.float32))[..., None]
+        reward = ((self.config.reward_scale * robot_perf) * self._present).astype(np.float32)  # (B, N)
+        reward = torch.from_numpy(reward[..., None])
         out = {
             "done": torch.from_numpy(terminated | truncated),
             "terminated": torch.from_numpy(terminated.copy()),
@@ -331,10 +336,12 @@ class SwarmEnv(EnvBase):
             per_agent[K.REWARD] = reward.clone()
         if self.task.has_sense:
             per_agent[K.TEAM] = torch.from_numpy(self.task.team).expand(self.num_envs, -1).clone()
-        for name, sl in self._groups:
-            n = sl.stop - sl.start
-            out[name] = TensorDict({key: v[:, sl] for key, v in per_agent.items()},
-                                   batch_size=(self.num_envs, n))
+        if len(self._groups) == 1:
+            out[self._groups[0][0]] = TensorDict(per_agent, batch_size=(self.num_envs, self.n_agents))
+        else:
+            for name, sl in self._groups:
+                out[name] = TensorDict({key: v[:, sl] for key, v in per_agent.items()},
+                                       batch_size=(self.num_envs, sl.stop - sl.start))
         return TensorDict(out, batch_size=self.batch_size)
 
     def _state_td(self) -> TensorDict:

@@ -43,55 +43,69 @@ _TWO_PI = 2.0 * math.pi
 # Kernels
 
 
-# atan(z) ~ z * P(z^2) on |z| <= tan(pi/8), least-squares fit: |error| < 1.5e-13 rad.
-_ATAN_C0 = 0.9999999999939927
-_ATAN_C1 = -0.3333333316356545
-_ATAN_C2 = 0.19999985961372943
-_ATAN_C3 = -0.1428519066399603
-_ATAN_C4 = 0.11100676979994663
-_ATAN_C5 = -0.08971411399165521
-_ATAN_C6 = 0.06892275926399628
-_ATAN_C7 = -0.03638483533015737
-_TAN_PI_8 = math.tan(math.pi / 8.0)
-_BEARING_EPS = 1e-9
-"""Bound on |fast bearing - the authors' bearing|, rad: the polynomial's 1.5e-13 plus rounding in
-the rotation and in ``atan2(dy, dx) - theta`` for headings up to ~1e5 rad of winding."""
+# Pass 1 of the kernel (finding each object's cone) runs in float32, eight objects per AVX2
+# instruction; the weights min(sigma / r, 1) are float32 too (the output is float32, and so was
+# the authors' Fortran), summed in float64. The binning stays exact: objects within
+# _BEARING_EPS32 (+ their half-width) of a cone edge go to the exact float64 rule.
+_F32 = np.float32
+# atan(z) ~ z * P(z^2) on |z| <= tan(pi/8), minimax fit: |error| < 3.6e-9 rad (float32 rounding
+# of the evaluation, ~1e-7, dominates).
+_ATAN32_C0 = _F32(0.9999998807907104)
+_ATAN32_C1 = _F32(-0.33332204818725586)
+_ATAN32_C2 = _F32(0.19961990416049957)
+_ATAN32_C3 = _F32(-0.1375497579574585)
+_ATAN32_C4 = _F32(0.07734919339418411)
+_TAN_PI_8_32 = _F32(math.tan(math.pi / 8.0))
+_PI_32 = _F32(math.pi)
+_PI_2_32 = _F32(0.5 * math.pi)
+_PI_4_32 = _F32(0.25 * math.pi)
+_ZERO_32 = _F32(0.0)
+_ONE_32 = _F32(1.0)
+_TINY_32 = _F32(1e-30)
+_R_EPS_32 = _F32(1e-10)
+_BLOCK = 32
+"""Pass 1 works on whole blocks of this many objects (rows of the object table are padded to a
+multiple): loops of 30 or 60 would otherwise spend much of their time in scalar remainders."""
+_BEARING_EPS32 = 1e-5
+"""Bound, rad, on the float32 pass's error in the bearing and in the cone edges it compares with
+(at most ~1e-6: rounding of the offsets, the rotation, the polynomial and the edges k dc - C/2)."""
 _PARALLEL_MIN_PAIRS = 1 << 15
-"""Observer-object pairs from which :func:`observe` splits the rows over numba threads (about
-5 ms of work at one thread). Smaller calls such as the env's W=32, N=30 (85k pairs, ~1 ms) run
-on the calling thread, where waking the pool, and any other process busy on the cores, would
-cost about as much as the split saves. ``numba.set_num_threads(1)`` turns the split off."""
+"""Observer-object pairs (padded rows) from which :func:`observe` splits the rows over numba
+threads (about 0.15 ms of work at one thread; the env's W=32, N=30 call is ~92k pairs). Smaller
+calls run on the calling thread, where waking the pool would cost about as much as the split
+saves. ``numba.set_num_threads(1)`` turns the split off."""
 
 # error_model="numpy" on every kernel: Python's zero-division checks keep LLVM from vectorising
 # the loops (the kernel ran ~5x slower with them).
 
 
 @njit(cache=True, error_model="numpy")
-def _fast_bearing(lx, ly):
-    """atan2(ly, lx) in [-pi, pi] without a libm call (branch-free, so loops over it vectorise).
+def _bearing32(dx, dy, c, s):
+    """Bearing in [-pi, pi], float32, of the offset (dx, dy) from an observer whose heading has
+    cosine c and sine s (all float32): atan2 in the observer's frame without a libm call,
+    branch-free so that loops over it vectorise.
 
     One division: with a = min / max of |lx|, |ly|, atan(a) = pi/4 + atan((a - 1) / (a + 1))
     for a > tan(pi/8), and (a - 1) / (a + 1) = (min - max) / (min + max).
     """
+    lx = c * dx + s * dy
+    ly = c * dy - s * dx
     ax = abs(lx)
     ay = abs(ly)
-    big = max(max(ax, ay), 1e-300)
+    big = max(max(ax, ay), _TINY_32)
     small = min(ax, ay)
-    reduce = small > _TAN_PI_8 * big
+    reduce = small > _TAN_PI_8_32 * big
     z = (small - big if reduce else small) / (small + big if reduce else big)
     u = z * z
-    p = _ATAN_C7
-    p = p * u + _ATAN_C6
-    p = p * u + _ATAN_C5
-    p = p * u + _ATAN_C4
-    p = p * u + _ATAN_C3
-    p = p * u + _ATAN_C2
-    p = p * u + _ATAN_C1
-    p = p * u + _ATAN_C0
-    ang = z * p + (0.25 * math.pi if reduce else 0.0)
-    ang = 0.5 * math.pi - ang if ay > ax else ang
-    ang = math.pi - ang if lx < 0.0 else ang
-    return -ang if ly < 0.0 else ang
+    p = _ATAN32_C4
+    p = p * u + _ATAN32_C3
+    p = p * u + _ATAN32_C2
+    p = p * u + _ATAN32_C1
+    p = p * u + _ATAN32_C0
+    ang = z * p + (_PI_4_32 if reduce else _ZERO_32)
+    ang = _PI_2_32 - ang if ay > ax else ang
+    ang = _PI_32 - ang if lx < _ZERO_32 else ang
+    return -ang if ly < _ZERO_32 else ang
 
 
 @njit(cache=True, error_model="numpy")
@@ -130,34 +144,42 @@ in the same cone) add to different memory cells, so the adds do not wait on each
 
 
 @njit(cache=True, error_model="numpy")
-def _observe_rows(lo, hi, robots, present, obj_x, obj_y, team, n_rods, n_beads, n_target, cones,
-                  cone_angle, sigma_bead, out):
+def _observe_rows(lo, hi, robots, present, obj_x, obj_y, n_obj, team, n_rods, n_beads,
+                  n_target, cones, cone_angle, sigma_bead, out):
     """Fill rows lo..hi-1 of ``out`` viewed as (W * N, blocks * cones); absent rows stay as given.
 
-    obj_x, obj_y (W, P): every object of a world, in the order robots (N), rod beads (n_rods *
-    n_beads, rod by rod), target points (n_target; 0 = no target block), obstacles (the rest;
-    their block is the last one of ``out`` when it has room for it).
-    Per observer, pass 1 finds the cone of every object in a branch-free loop that vectorises:
-    an object whose interval [alpha - w, alpha + w] provably lies inside one cone, away from the
-    +-pi seam, has overlap / 2w = 1 there, which needs only the bound w <= PART_SIZE / (2 r)
-    (atan x <= x) and a bearing good to _BEARING_EPS; the same loop computes each object's
-    weight min(sigma / r, 1). Its bin is that cone, K (not seen) or K + 1 (on or near an edge or
-    the +-pi seam: the exact rule decides). Pass 1 skips the rods of other teams and, with cones
-    spanning at most pi, a rod or target wholly behind the observer. Pass 2 sums the weights segment by segment (the
-    robots, each rod, the target, the obstacles) in float64 into the segment's block and stores
-    them in ``out``'s dtype. One flat function: helper calls taking arrays cost more than the
-    sums (numba's reference counting).
+    obj_x, obj_y (W, P >= n_obj, padded to whole _BLOCKs): every object of a world, in the order
+    robots (N), rod beads (n_rods * n_beads, rod by rod), target points (n_target; 0 = no target
+    block), obstacles (the rest up to n_obj; their block is the last one of ``out`` when it has
+    room for it).
+
+    Per observer, pass 1 finds the cone of every object in a branch-free float32 loop that
+    vectorises: an object whose interval [alpha - w, alpha + w] provably lies inside one cone,
+    away from the +-pi seam, has overlap / 2w = 1 there, which needs only the bound
+    w <= PART_SIZE / (2 r) (atan x <= x) and a bearing good to _BEARING_EPS32. The same loop
+    computes each object's weight min(sigma / r, 1). Its bin is that cone, K (not seen) or K + 1
+    (on or near an edge or the +-pi seam: the exact float64 rule decides). Pass 1 skips the rods
+    of other teams and, with cones spanning at most pi, a rod or target wholly behind the
+    observer. Pass 2 sums the weights segment by segment (the robots, each rod, the target, the
+    obstacles) in float64 into the segment's block and stores them in ``out``'s dtype. One flat
+    function: helper calls taking arrays cost more than the sums (numba's reference counting).
     """
     n = robots.shape[1]
-    n_obj = obj_x.shape[1]
+    n_pad = obj_x.shape[1]
     width = out.shape[2]
     half = 0.5 * cone_angle
-    inv_dc = cones / cone_angle
-    dc = cone_angle / cones  # cone k is [k dc - half, (k + 1) dc - half], to rounding, which
-    # the margin's _BEARING_EPS covers many times over
-    top = cones - 1.0
-    seen_not_binned = cones + 1.0
-    margin_per_inv_r = 0.5 * PART_SIZE * (1.0 + 1e-12)  # the factor covers rounding of atan
+    # float32 pass-1 constants; cone k is [k dc - half, (k + 1) dc - half] to within the
+    # _BEARING_EPS32 of the margin
+    half32 = _F32(half)
+    inv_dc32 = _F32(cones / cone_angle)
+    dc32 = _F32(cone_angle / cones)
+    top32 = _F32(cones - 1)
+    cones32 = _F32(cones)
+    seen_not_binned32 = _F32(cones + 1)
+    margin_per_inv_r32 = _F32(0.5 * PART_SIZE * (1.0 + 1e-5))  # the factor covers rounding
+    eps32 = _F32(_BEARING_EPS32)
+    sigma_robot32 = _F32(ROBOT_SIGMA_UM)
+    sigma_bead32 = _F32(sigma_bead)
     edges = np.empty(cones + 1)
     for k in range(cones + 1):
         edges[k] = _edge(float(k), cones, cone_angle)
@@ -183,8 +205,10 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, team, n_rods, n_beads, 
         seg_lo[sg], seg_hi[sg], seg_off[sg] = n + n_rods * n_beads + n_target, n_obj, width - cones
     skip = np.zeros(n_seg, np.bool_)
     behind = -1.1 * PART_SIZE
-    weight = np.empty(n_obj)  # scratch once per call, not per observer
-    bins = np.empty(n_obj, np.int64)
+    weight = np.empty(n_pad, np.float32)  # scratch once per call, not per observer
+    rel_x = np.empty(n_pad, np.float32)
+    rel_y = np.empty(n_pad, np.float32)
+    bins = np.empty(n_pad, np.int32)
     stride = cones + 2
     hist = np.empty(_LANES * stride)
     exact = np.empty(cones)
@@ -199,8 +223,10 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, team, n_rods, n_beads, 
         th = robots[wi, i, 2]
         c = math.cos(th)
         s = math.sin(th)
+        c32 = _F32(c)
+        s32 = _F32(s)
         own = team[wi, i]
-        for sg in range(n_seg):  # pass 1, segment by segment
+        for sg in range(n_seg):  # which segments pass 1 can skip
             skip[sg] = seg_rod[sg] >= 0 and own >= 0 and own != seg_rod[sg]  # another team's rod
             if sg > 0 and sg < n_seg - has_obstacles and half <= 0.5 * math.pi:
                 # a segment of points on a line (rod, target) that lies wholly behind the
@@ -209,22 +235,34 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, team, n_rods, n_beads, 
                 last = seg_hi[sg] - 1
                 skip[sg] |= ((c * (obj_x[wi, first] - xi) + s * (obj_y[wi, first] - yi) < behind)
                              & (c * (obj_x[wi, last] - xi) + s * (obj_y[wi, last] - yi) < behind))
+        sg = 0
+        while sg < n_seg:  # pass 1 over each run of segments not skipped, in whole blocks
             if skip[sg]:
+                sg += 1
                 continue
-            for q in range(seg_lo[sg], seg_hi[sg]):  # (c dx + s dy, c dy - s dx): observer frame
-                dx = obj_x[wi, q] - xi
-                dy = obj_y[wi, q] - yi
-                inv = 1.0 / (math.sqrt(dx * dx + dy * dy) + 1e-10)
-                a = _fast_bearing(c * dx + s * dy, c * dy - s * dx)
-                margin = margin_per_inv_r * inv + _BEARING_EPS
-                kf = math.floor((a + half) * inv_dc)
-                kf = 0.0 if kf < 0.0 else (top if kf > top else kf)
-                low = kf * dc - half
-                inside = ((a - margin >= low) & (a + margin <= low + dc)
-                          & (abs(a) + margin < math.pi))
-                seen = abs(a) < half + margin
-                bins[q] = int(kf if inside else (seen_not_binned if seen else float(cones)))
-                weight[q] = min((ROBOT_SIGMA_UM if q < n else sigma_bead) * inv, 1.0)
+            run_end = sg
+            while run_end + 1 < n_seg and not skip[run_end + 1]:
+                run_end += 1
+            q_lo = (seg_lo[sg] // _BLOCK) * _BLOCK  # whole, aligned blocks: the vector loops
+            q_hi = min(-(-seg_hi[run_end] // _BLOCK) * _BLOCK, n_pad)  # need no scalar tail
+            sg = run_end + 1
+            for q in range(q_lo, q_hi):  # offsets: float64 in, float32 out
+                rel_x[q] = _F32(obj_x[wi, q] - xi)
+                rel_y[q] = _F32(obj_y[wi, q] - yi)
+            for q in range(q_lo, q_hi):  # all float32: eight lanes per instruction
+                dx = rel_x[q]
+                dy = rel_y[q]
+                inv = _ONE_32 / (math.sqrt(dx * dx + dy * dy) + _R_EPS_32)
+                a = _bearing32(dx, dy, c32, s32)
+                margin = margin_per_inv_r32 * inv + eps32
+                kf = np.floor((a + half32) * inv_dc32)
+                kf = _ZERO_32 if kf < _ZERO_32 else (top32 if kf > top32 else kf)
+                low = kf * dc32 - half32
+                inside = ((a - margin >= low) & (a + margin <= low + dc32)
+                          & (abs(a) + margin < _PI_32))
+                seen = abs(a) < half32 + margin
+                bins[q] = np.int32(kf if inside else (seen_not_binned32 if seen else cones32))
+                weight[q] = min((sigma_robot32 if q < n else sigma_bead32) * inv, _ONE_32)
         for j in range(n):  # the robots block sees present robots j != i only
             if j == i or not present[wi, j]:
                 bins[j] = cones
@@ -260,14 +298,14 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, team, n_rods, n_beads, 
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def _observe_parallel(n_chunks, robots, present, obj_x, obj_y, team, n_rods, n_beads, n_target,
-                      cones, cone_angle, sigma_bead, out):
+def _observe_parallel(n_chunks, robots, present, obj_x, obj_y, n_obj, team, n_rods,
+                      n_beads, n_target, cones, cone_angle, sigma_bead, out):
     """:func:`_observe_rows` over all W * N rows, split into n_chunks contiguous runs of rows."""
     total = robots.shape[0] * robots.shape[1]
     for chunk in prange(n_chunks):
-        _observe_rows(chunk * total // n_chunks, (chunk + 1) * total // n_chunks, robots, present,
-                      obj_x, obj_y, team, n_rods, n_beads, n_target, cones, cone_angle,
-                      sigma_bead, out)
+        _observe_rows(chunk * total // n_chunks, (chunk + 1) * total // n_chunks, robots,
+                      present, obj_x, obj_y, n_obj, team, n_rods, n_beads, n_target, cones,
+                      cone_angle, sigma_bead, out)
 
 
 @njit(cache=True, error_model="numpy")
@@ -279,8 +317,9 @@ def _object_table(robots, rods, target, obstacles, spacing, n_beads):
     n_rods = rods.shape[1]
     n_target = n_beads if target.shape[1] == 3 else 0
     n_obj = n + n_rods * n_beads + n_target + obstacles.shape[1]
-    obj_x = np.empty((n_worlds, n_obj))
-    obj_y = np.empty((n_worlds, n_obj))
+    n_pad = -(-n_obj // _BLOCK) * _BLOCK
+    obj_x = np.zeros((n_worlds, n_pad))  # the padding (zeros) only fills pass 1's vectors
+    obj_y = np.zeros((n_worlds, n_pad))
     c_beads = 0.5 * (n_beads - 1)
     for wi in range(n_worlds):
         for i in range(n):
@@ -538,7 +577,9 @@ def observe(robots, rods, *, cones: int, cone_angle: float, target=None, obstacl
     obst_pts = _obstacle_points(obstacles, n_worlds)  # (W, K or 0, 2)
     obj_x, obj_y = _object_table(robots, rods, target, obst_pts, spacing, n_beads)
     obs = np.zeros((n_worlds, n, blocks * cones), dtype=np.float32)
-    args = (robots, present, obj_x, obj_y, team, rods.shape[1], n_beads, n_beads * (target.shape[1] > 0),
+    n_target = n_beads if target.shape[1] else 0
+    n_obj = n + rods.shape[1] * n_beads + n_target + obst_pts.shape[1]
+    args = (robots, present, obj_x, obj_y, n_obj, team, rods.shape[1], n_beads, n_target,
             int(cones), float(cone_angle), spacing, obs)
     threads = numba.get_num_threads()
     if threads > 1 and n_worlds * n * obj_x.shape[1] >= _PARALLEL_MIN_PAIRS:

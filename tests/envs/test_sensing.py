@@ -229,14 +229,27 @@ def test_large_swarm_matches_the_oracle_on_both_kernel_paths():
     assert robots.shape[1] * (robots.shape[1] + 60) >= sensing._PARALLEL_MIN_PAIRS
 
 
-def test_fast_bearing_is_within_its_stated_error():
+def test_float32_binning_errors_are_well_within_the_margin():
+    # pass 1 bins in float32: its bearing (offsets rounded to float32, the rotation, the
+    # polynomial) and its cone edges k dc - C/2 must each stay far inside _BEARING_EPS32
     rng = np.random.default_rng(2)
-    scale = 10.0 ** rng.uniform(-8, 4, (20000, 1))
-    pts = np.concatenate([rng.normal(0.0, 1.0, (20000, 2)) * scale,
-                          [[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [-1, -1], [1, -1e-300]]])
-    got = np.array([sensing._fast_bearing(x, y) for x, y in pts])
-    err = np.abs(got - np.arctan2(pts[:, 1], pts[:, 0]))
-    assert err.max() < 1e-3 * sensing._BEARING_EPS  # the binning margin must cover the error
+    m = 20000
+    scale = 10.0 ** rng.uniform(-3, 3, (m, 1))  # um
+    d = np.concatenate([rng.normal(0.0, 1.0, (m, 2)) * scale,
+                        [[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [-1, -1], [1, -1e-30]]])
+    theta = rng.uniform(-1e3, 1e3, len(d))  # wound headings
+    theta[-7:] = 0.0
+    f32 = np.float32
+    got = np.array([sensing._bearing32(f32(x), f32(y), f32(math.cos(t)), f32(math.sin(t)))
+                    for (x, y), t in zip(d, theta)], dtype=np.float64)
+    want = np.arctan2(d[:, 1], d[:, 0]) - theta
+    err = np.abs((got - want + np.pi) % (2 * np.pi) - np.pi)
+    assert err.max() < 0.25 * sensing._BEARING_EPS32
+    for cones, cone_angle in [(5, math.pi), (10, 6.2832), (10, 2 * math.pi), (3, 1.0), (1, 0.3)]:
+        k = np.arange(cones + 1, dtype=np.float32)
+        low32 = k * f32(cone_angle / cones) - f32(0.5 * cone_angle)
+        edges = -cone_angle / 2 + cone_angle * np.arange(cones + 1) / cones
+        assert np.abs(low32.astype(np.float64) - edges).max() < 0.25 * sensing._BEARING_EPS32
 
 
 # ---------------------------------------------------------------------------------------------
