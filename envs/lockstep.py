@@ -433,15 +433,19 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
             for r in range(n_rod):
                 # rod-frame coordinates t (axial), h (normal) in each lane; reach
                 for k in range(n_l):
-                    tl[k] = (x[i, k] - rx[r, k]) * ce[r, k] + (y[i, k] - ry[r, k]) * se[r, k]
-                for k in range(n_l):
-                    hl[k] = -(x[i, k] - rx[r, k]) * se[r, k] + (y[i, k] - ry[r, k]) * ce[r, k]
+                    px = x[i, k] - rx[r, k]
+                    py = y[i, k] - ry[r, k]
+                    tl[k] = px * ce[r, k] + py * se[r, k]
+                    hl[k] = -px * se[r, k] + py * ce[r, k]
                 n_ok = 0
+                n_close = 0
                 for k in range(n_l):  # out of reach: h^2 := sigma^2, so no bead is in range
                     ok = (abs(hl[k]) < sigma) & (abs(tl[k]) < lim) & (prf[i, k] != 0.0)
                     okl[k] = 1.0 if ok else 0.0
-                    h2l[k] = hl[k] * hl[k] if ok else sigma2
+                    h2 = hl[k] * hl[k] if ok else sigma2
+                    h2l[k] = h2
                     n_ok += 1 if ok else 0
+                    n_close += 1 if h2 < rcap2 else 0  # can the force cap bind (r^2 >= h^2)?
                 if n_ok == 0:
                     continue
                 # bead range covering every lane in reach: each lane's beads within
@@ -465,11 +469,7 @@ def _simulate_lanes(pos, rod, act, pres, obst, keys, noisy, prm, n_sub, n_beads,
                 # beads lo_u..hi_u, in bead order: axial force, normal force, torque, sum of g
                 for q in range(3 * n_l):
                     acc_flat[q] = 0.0
-                # can the force cap bind for this robot in any lane? (r^2 >= h^2 >= rcap2: no)
-                n_close = 0
-                for k in range(n_l):
-                    n_close += 1 if h2l[k] < rcap2 else 0
-                if n_close == 0:
+                if n_close == 0:  # no lane where the cap can bind (r^2 >= h^2 >= rcap2)
                     for j in range(lo_u, hi_u + 1):
                         sj = (j - c_beads) * d
                         for k in range(n_l):
