@@ -47,7 +47,8 @@ def bench(task: str, n: int, b: int, steps: int, rounds: int = 40) -> tuple[floa
             seen.append(td)  # each step's input TensorDict, read back after the timed block
             td = step_mdp(env.step(td))
         t1 = time.perf_counter()
-        inputs = [(x[K.ROBOTS].numpy(), x[K.RODS].numpy(), x[K.AGENTS, K.ACTION].numpy()) for x in seen]
+        inputs = [(x[K.ROBOTS].numpy(), x[K.RODS].numpy(), x[K.AGENTS, K.ACTION].numpy())
+                  for x in seen]
         t2 = time.perf_counter()
         for robots, rods, acts in inputs:
             step(robots, rods, acts, env.params, rng)

@@ -315,7 +315,7 @@ class SwarmEnv(EnvBase):
             obs = np.concatenate([obs, self._sense[:, self._team_rod, None].astype(np.float32)], -1)
         self._last_touch, self._last_overridden = touch, overridden
         robot_perf = perf if self._team_rod is None else perf[:, self._team_rod]  # (B, 1|N)
-        reward = ((self.config.reward_scale * robot_perf) * self._present).astype(np.float32)  # (B, N)
+        reward = ((self.config.reward_scale * robot_perf) * self._present).astype(np.float32)
         reward = torch.from_numpy(reward[..., None])
         out = {
             "done": torch.from_numpy(terminated | truncated),
@@ -337,7 +337,8 @@ class SwarmEnv(EnvBase):
         if self.task.has_sense:
             per_agent[K.TEAM] = torch.from_numpy(self.task.team).expand(self.num_envs, -1).clone()
         if len(self._groups) == 1:
-            out[self._groups[0][0]] = TensorDict(per_agent, batch_size=(self.num_envs, self.n_agents))
+            out[self._groups[0][0]] = TensorDict(per_agent,
+                                                 batch_size=(self.num_envs, self.n_agents))
         else:
             for name, sl in self._groups:
                 out[name] = TensorDict({key: v[:, sl] for key, v in per_agent.items()},

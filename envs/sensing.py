@@ -197,12 +197,13 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, n_obj, team, n_rods, n_
         seg_off[1 + rr] = cones
         seg_rod[1 + rr] = rr
     sg = 1 + n_rods
+    rods_end = n + n_rods * n_beads
     if n_target > 0:
-        seg_lo[sg], seg_hi[sg], seg_off[sg] = n + n_rods * n_beads, n + n_rods * n_beads + n_target, 2 * cones
+        seg_lo[sg], seg_hi[sg], seg_off[sg] = rods_end, rods_end + n_target, 2 * cones
         sg += 1
     has_obstacles = sg < n_seg
     if has_obstacles:
-        seg_lo[sg], seg_hi[sg], seg_off[sg] = n + n_rods * n_beads + n_target, n_obj, width - cones
+        seg_lo[sg], seg_hi[sg], seg_off[sg] = rods_end + n_target, n_obj, width - cones
     skip = np.zeros(n_seg, np.bool_)
     behind = -1.1 * PART_SIZE
     weight = np.empty(n_pad, np.float32)  # scratch once per call, not per observer
