@@ -195,6 +195,26 @@ def test_noise_key_replays_the_step_through_the_sim_model():
     assert (quiet.rollout(2, random_policy(quiet, 0))["next", K.NOISE_KEY] == 0).all()
 
 
+def test_noise_keys_are_nonzero_and_each_env_draws_from_its_own_generator():
+    env, twin = (make_env("rotation", n_agents=2, num_envs=3, seed=4) for _ in range(2))
+    env.reset()
+    twin.reset()
+
+    class ZeroFirst:  # a bit generator whose first raw draw is 0 (a noiseless-step marker)
+        def __init__(self):
+            self.draws = iter([0, 0, 7])
+            self.bit_generator = self
+
+        def random_raw(self):
+            return next(self.draws)
+
+    expected = twin._draw_keys()
+    env._rngs[1] = ZeroFirst()
+    keys = env._draw_keys()
+    assert keys.dtype == np.uint64 and (expected != 0).all()
+    assert keys.tolist() == [expected[0], 7, expected[2]]  # zeros drawn again, env by env
+
+
 def test_team_reward_is_100_times_the_performance():
     env = make_env("rotation", n_agents=5, num_envs=2, seed=0)
     nxt = env.rollout(2, random_policy(env, 0))["next"]
