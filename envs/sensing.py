@@ -247,10 +247,14 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, n_obj, team, n_rods, n_
             q_lo = (seg_lo[sg] // _BLOCK) * _BLOCK  # whole, aligned blocks: the vector loops
             q_hi = min(-(-seg_hi[run_end] // _BLOCK) * _BLOCK, n_pad)  # need no scalar tail
             sg = run_end + 1
-            for q in range(q_lo, q_hi):  # offsets: float64 in, float32 out
+            # unsigned indices: numba adds no negative-index wrap-around, so LLVM sees
+            # contiguous loads and stores (signed ones became gathers and scatters)
+            for qq in range(q_hi - q_lo):  # offsets: float64 in, float32 out
+                q = np.uint64(q_lo + qq)
                 rel_x[q] = _F32(obj_x[wi, q] - xi)
                 rel_y[q] = _F32(obj_y[wi, q] - yi)
-            for q in range(q_lo, q_hi):  # all float32: eight lanes per instruction
+            for qq in range(q_hi - q_lo):  # all float32: eight lanes per instruction
+                q = np.uint64(q_lo + qq)
                 dx = rel_x[q]
                 dy = rel_y[q]
                 inv = _ONE_32 / (math.sqrt(dx * dx + dy * dy) + _R_EPS_32)
@@ -263,7 +267,7 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, n_obj, team, n_rods, n_
                           & (abs(a) + margin < _PI_32))
                 seen = abs(a) < half32 + margin
                 bins[q] = np.int32(kf if inside else (seen_not_binned32 if seen else cones32))
-                weight[q] = min((sigma_robot32 if q < n else sigma_bead32) * inv, _ONE_32)
+                weight[q] = min((sigma_robot32 if q_lo + qq < n else sigma_bead32) * inv, _ONE_32)
         for j in range(n):  # the robots block sees present robots j != i only
             if j == i or not present[wi, j]:
                 bins[j] = cones
@@ -274,8 +278,9 @@ def _observe_rows(lo, hi, robots, present, obj_x, obj_y, n_obj, team, n_rods, n_
                 continue
             for k in range(_LANES * stride):
                 hist[k] = 0.0
-            for q in range(seg_lo[sg], seg_hi[sg]):
-                hist[(q & (_LANES - 1)) * stride + bins[q]] += weight[q]
+            for qq in range(seg_hi[sg] - seg_lo[sg]):
+                q = np.uint64(seg_lo[sg] + qq)
+                hist[np.uint64((q & (_LANES - 1)) * stride + bins[q])] += weight[q]
             off = seg_off[sg]
             rare = 0.0  # weights are > 0: a nonzero K + 1 cell means an object for the exact rule
             for lane in range(_LANES):
