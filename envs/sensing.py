@@ -316,9 +316,10 @@ def _observe_parallel(n_chunks, robots, present, obj_x, obj_y, n_obj, team, n_ro
 
 @njit(cache=True, error_model="numpy")
 def _object_table(robots, rods, target, obstacles, spacing, n_beads):
-    """(obj_x, obj_y), each (W, P): per world the robots, the rods' beads (rod by rod), the
-    target's virtual points (target (W, 3) or (W, 0)) and the obstacles (W, K, 2), the object
-    order of :func:`_observe_rows`; beads as :func:`rod_beads` places them."""
+    """(obj_x, obj_y), each (W, P) with P padded with zeros to whole _BLOCKs: per world the
+    robots, the rods' beads (rod by rod), the target's virtual points (target (W, 3) or (W, 0))
+    and the obstacles (W, K, 2), the object order of :func:`_observe_rows`; beads as
+    :func:`rod_beads` places them (the oracle tests compare against those)."""
     n_worlds, n = robots.shape[0], robots.shape[1]
     n_rods = rods.shape[1]
     n_target = n_beads if target.shape[1] == 3 else 0
