@@ -40,6 +40,7 @@ from swarm_rl.envs.kernels import (
     _turn_cs,
 )
 from swarm_rl.envs.noise import fill_normals, seed_state
+from swarm_rl.envs.simd import wide
 
 MAX_LANES = 32
 """Worlds per lock-step group (a group runs on one thread; more lanes amortise its per-robot
@@ -735,3 +736,6 @@ def simulate_groups(robots, rods, actions, present, obstacles, keys, noisy, prm,
             _simulate_lanes(robots[lo:hi], rods[lo:hi], actions[lo:hi], present[lo:hi],
                             obstacles[lo:hi], keys[lo:hi], noisy, prm, n_sub, n_beads,
                             check_every, capped[lo:hi])
+
+
+simulate_groups = wide(simulate_groups)  # 512-bit vectors where the CPU has them (envs/simd.py)

@@ -14,6 +14,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from swarm_rl.envs.simd import wide
+
 __all__ = [
     "observe",
     "rod_beads",
@@ -312,6 +314,11 @@ def _observe_parallel(n_chunks, robots, present, obj_x, obj_y, n_obj, team, n_ro
         _observe_rows(chunk * total // n_chunks, (chunk + 1) * total // n_chunks, robots,
                       present, obj_x, obj_y, n_obj, team, n_rods, n_beads, n_target, cones,
                       cone_angle, sigma_bead, out)
+
+
+# 512-bit vectors where the CPU has them (envs/simd.py): the object loops run 16 floats per op
+_observe_rows = wide(_observe_rows)
+_observe_parallel = wide(_observe_parallel)
 
 
 @njit(cache=True, error_model="numpy")
