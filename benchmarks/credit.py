@@ -32,7 +32,7 @@ from torchrl.envs.utils import step_mdp
 from physics import packed_at_rod  # benchmarks/physics.py: the same packed layout
 from swarm_rl import keys as K
 from swarm_rl.credit import CounterfactualCredit, coarse_params
-from swarm_rl.envs import make_env
+from swarm_rl.envs import make_env, simd
 from swarm_rl.envs.model import SimModel
 
 AUTHORS_MS = {("grid", 30): 39.0, ("packed", 30): 139.0, ("grid", 100): 190.0}
@@ -100,7 +100,8 @@ def time_env(env, base, layout: str, steps: int, repeats: int = 1) -> tuple[floa
 
 def speed(args) -> None:
     print(f"\n== speed (rotation, {os.cpu_count()} CPU cores, numba threads "
-          f"{os.environ.get('NUMBA_NUM_THREADS', 'default')}) ==")
+          f"{os.environ.get('NUMBA_NUM_THREADS', 'default')}, lock-step kernel with "
+          f"{512 if simd.ACTIVE else 256}-bit vectors) ==")
     print(f"{'N':>4} {'layout':>7} {'B':>3} {'model':>12} {'cand':>5} {'ms/step':>9} "
           f"{'env-st/s':>9} {'agent-st/s':>10} {'x plain':>8} {'ms/env-st':>9} {'vs authors':>10}")
     for n in args.n:

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from swarm_rl.envs import simd
 from swarm_rl.envs.physics import PhysicsParams, step
 
 FORTRAN_MS = {30: (5.3, 8.4), 100: (20.8, 32.9), 200: (48.0, 75.0), 1000: (460.0, 623.0)}
@@ -100,7 +101,8 @@ def main() -> None:
     params = getattr(PhysicsParams, args.preset)()
     import numba
 
-    print(f"preset={args.preset} substeps={params.n_substeps} numba threads={numba.get_num_threads()}")
+    print(f"preset={args.preset} substeps={params.n_substeps} numba threads={numba.get_num_threads()}"
+          f" lock-step vectors={512 if simd.ACTIVE else 256}-bit")
     print(f"{'N':>5} {'W':>3} {'layout':>7} {'ms/world-step':>14} {'world-steps/s':>14} "
           f"{'fortran ms':>11} {'speed-up':>9}")
     for n in args.n:

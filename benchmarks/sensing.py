@@ -11,6 +11,7 @@ import time
 import numba
 import numpy as np
 
+from swarm_rl.envs import simd
 from swarm_rl.envs.sensing import observe
 
 
@@ -55,7 +56,7 @@ def main():
                   lambda: observe(robots_l, rods_l, cones=10, cone_angle=6.2832, target=target_l)))
     print("ms per call, best of 7: wall time with 1 and with all numba threads "
           f"({numba.get_num_threads()}), and the CPU time of the 1-thread call (steady when other "
-          "processes share the cores)")
+          f"processes share the cores); {512 if simd.ACTIVE else 256}-bit vectors")
     for name, fn in cases:
         numba.set_num_threads(1)
         one, cpu = _time(fn), _time(fn, time.thread_time)
