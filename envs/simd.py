@@ -70,6 +70,7 @@ def _build_target():
     class WideTarget(registry.CPUTarget):
         @threadsafe_cached_property
         def _toplevel_target_context(self):
+            registry.cpu_target.target_context  # numba's own first: it must not see the override
             saved = config.CPU_FEATURES
             config.CPU_FEATURES = _host_features() + ",-prefer-256-bit"
             try:

@@ -67,3 +67,11 @@ def test_opt_out(env):
     out = subprocess.run([sys.executable, "-c", code], env={**os.environ, **env},
                          capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "CPUDispatcher"]
+
+
+def test_numba_default_build_keeps_its_features_when_simd_is_imported_first():
+    code = ("from swarm_rl.envs import simd; from numba.core import registry; "
+            "print(registry.cpu_target.target_context.codegen()._tm_features.split(',')[-1])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out != "-prefer-256-bit"
