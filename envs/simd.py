@@ -12,8 +12,9 @@ are bit-for-bit those of the default build (``tests/envs/test_simd.py``).
 
 Active only when the CPU has AVX-512F, ``NUMBA_CPU_FEATURES`` is not set (a user's explicit
 choice wins) and ``SWARM_RL_WIDE_VECTORS`` is not ``0``; otherwise, or should numba's internals
-not accept the second target, :func:`wide` returns the function as it was (``ACTIVE`` says which).
-The copies are cached on disk like the originals (their entries are keyed by CPU features).
+not accept the second target (a small probe is compiled through it at import, cached after the
+first run), :func:`wide` returns the function as it was (``ACTIVE`` says which). The copies are
+cached on disk like the originals (their entries are keyed by CPU features).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from __future__ import annotations
 import os
 import types as _pytypes
 
+import numpy as np
+from numba import njit
 from numba.core import config, dispatcher
 
 ENV_VAR = "SWARM_RL_WIDE_VECTORS"
@@ -94,13 +97,6 @@ def _build_target():
 _DISPATCHER = None
 ACTIVE = False
 """Whether :func:`wide` compiles with 512-bit vectors in this process."""
-if _wanted():
-    try:
-        _DISPATCHER = _build_target()
-        ACTIVE = True
-    except Exception:  # numba internals changed: keep the default build
-        _DISPATCHER = None
-
 _COPIES: dict = {}
 
 
@@ -134,3 +130,35 @@ def wide(func):
         out.enable_caching()
     _COPIES[func] = out
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _probe_scale(a, c):
+    for k in range(a.shape[0]):
+        a[k] *= c
+
+
+@njit(cache=True, error_model="numpy")
+def _probe(n):
+    a = np.arange(n) * 0.5  # an @overload compiled for the default target
+    _probe_scale(a, 2.0)  # a numba function: its copy is compiled here too
+    return a
+
+
+def _activate() -> None:
+    """Build the wide target and compile a probe through it (cached after the first run); on
+    any failure (numba internals changed) stay with the default build."""
+    global _DISPATCHER, ACTIVE
+    if not _wanted():
+        return
+    try:
+        _DISPATCHER = _build_target()
+        ACTIVE = True
+        if not np.array_equal(wide(_probe)(8), np.arange(8.0)):
+            raise RuntimeError("wide build of the probe computed something else")
+    except Exception:
+        _DISPATCHER, ACTIVE = None, False
+        _COPIES.clear()
+
+
+_activate()

@@ -75,3 +75,18 @@ def test_numba_default_build_keeps_its_features_when_simd_is_imported_first():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out != "-prefer-256-bit"
+
+
+def test_falls_back_to_the_default_build_when_numba_refuses_the_wide_target():
+    code = ("import numba.core.dispatcher as d\n"
+            "init = d.Dispatcher.__init__\n"
+            "def refuse(self, *a, **k):\n"
+            "    if type(self).__name__ == 'WideDispatcher':\n"
+            "        raise RuntimeError('no second target in this numba')\n"
+            "    init(self, *a, **k)\n"
+            "d.Dispatcher.__init__ = refuse\n"
+            "from swarm_rl.envs import simd, lockstep\n"
+            "print(simd.ACTIVE, type(lockstep.simulate_groups).__name__, len(simd._COPIES))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["False", "CPUDispatcher", "0"]
