@@ -1,6 +1,6 @@
 """Counterfactual credit: speed next to the plain env, and a cheaper re-simulation model's agreement.
 
-    python benchmarks/credit.py [--n 30 100] [--b 1 16] [--steps 5] [--repeats 3] [--substeps 100 50]
+    python benchmarks/credit.py [--n 30 100] [--b 1 16] [--steps 5] [--repeats 5] [--substeps 100 50]
                                 [--agree-steps 30] [--agree-tasks rotation transport]
                                 [--policy RUN] [--skip-speed] [--skip-agreement]
 
@@ -182,7 +182,7 @@ def main() -> None:
     parser.add_argument("--n", type=int, nargs="+", default=[30, 100], help="swarm sizes")
     parser.add_argument("--b", type=int, nargs="+", default=[1, 16], help="envs per batch")
     parser.add_argument("--steps", type=int, default=5, help="timed env steps per round")
-    parser.add_argument("--repeats", type=int, default=3, help="rounds per row; the best is shown")
+    parser.add_argument("--repeats", type=int, default=5, help="rounds per row; the best is shown")
     parser.add_argument("--substeps", type=int, nargs="+", default=[100, 50],
                         help="substeps of the cheaper re-simulation models (exact: 900)")
     parser.add_argument("--agree-steps", type=int, default=30, help="rollout length for agreement")
