@@ -25,6 +25,7 @@ import types as _pytypes
 import numpy as np
 from numba import njit
 from numba.core import config, dispatcher
+from numba.core.caching import NullCache
 
 ENV_VAR = "SWARM_RL_WIDE_VECTORS"
 
@@ -126,7 +127,7 @@ def wide(func):
                                  py.__closure__)
     copy.__qualname__, copy.__module__, copy.__doc__ = py.__qualname__, py.__module__, py.__doc__
     out = _DISPATCHER(py_func=copy, locals=dict(func.locals), targetoptions=dict(func.targetoptions))
-    if func._cache.__class__.__name__ != "NullCache":
+    if not isinstance(func._cache, NullCache):  # cache=True: cache the copy too
         out.enable_caching()
     _COPIES[func] = out
     return out
