@@ -8,13 +8,15 @@ exports below are imported on first access.
 
 __version__ = "0.1.0"
 
-__all__ = ["load_run"]
+__all__ = ["load_run", "MirroredPolicy", "ObservationLayout", "mirror_observation", "swap_turns"]
 
-_LAZY = {"load_run": "swarm_rl.run"}
+_LAZY = {"load_run": "swarm_rl.run", "MirroredPolicy": "swarm_rl.mirror",
+         "ObservationLayout": "swarm_rl.mirror", "mirror_observation": "swarm_rl.mirror",
+         "swap_turns": "swarm_rl.mirror"}
 
 
 def __getattr__(name: str):
-    """Import ``load_run`` (torch, torchrl) on first access."""
+    """Import the exports (torch, torchrl) on first access."""
     if name in _LAZY:
         import importlib
 
