@@ -3,8 +3,11 @@ robots or on another physics preset; writes the metrics as JSON and CSV.
 
     python recipes/evaluate.py runs/rotation/counterfactual-ippo-n30-seed0
     python recipes/evaluate.py RUN --n-agents 9 --malfunction 0.2 --physics experiment
+    python recipes/evaluate.py RUN --video            # also an MP4 of one episode (RUN/video-*.mp4)
+    python recipes/evaluate.py RUN --video ep.mp4 --video-stride 2
 
-Wiring only: ``swarm_rl.load_run`` + ``swarm_rl.envs.make_env`` + ``swarm_rl.evaluation``.
+Wiring only: ``swarm_rl.load_run`` + ``swarm_rl.envs.make_env`` + ``swarm_rl.evaluation`` (+
+``swarm_rl.video`` for ``--video``).
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from typing import Annotated, Literal
 
 import tyro
 
+VIDEO_DEFAULT = "default"
+"""``--video`` without a path (or with this word): ``<run dir>/video-<settings>.mp4``."""
 _DEFAULT_STEPS = {"rotation": 1000, "transport": 3000}
 """The paper's evaluation episode lengths."""
 
@@ -47,17 +52,32 @@ class EvaluateConfig:
     """Take the most likely action instead of sampling (the authors sampled)."""
     out: Path | None = None
     """Output stem (writes <out>.json and <out>.csv); None = <run dir>/eval-<settings>."""
+    video: str | None = None
+    """Also write an MP4 of one more episode (same settings) at a fixed field of view, with a
+    scale bar, the time and the rod's omega (or the distance to the target) on every frame:
+    the path, or --video alone for <run dir>/video-<settings>.mp4."""
+    video_stride: int = 1
+    """Actions between video frames."""
+    video_fps: float = 10.0
+    """Frames per second of the video."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.malfunction <= 1.0:
             raise ValueError(f"malfunction must be in [0, 1], got {self.malfunction}")
-        for name in ("episodes", "num_envs"):
+        for name in ("episodes", "num_envs", "video_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.video_fps > 0:
+            raise ValueError(f"video_fps must be > 0, got {self.video_fps}")
 
 
 def main(args: list[str] | None = None) -> dict:
     """Parse the CLI, evaluate, write <out>.json / <out>.csv; returns the summary."""
+    args = list(sys.argv[1:] if args is None else args)
+    for i, a in enumerate(args):  # --video without a value: the default path
+        if a == "--video" and (i + 1 == len(args) or args[i + 1].startswith("-")):
+            args.insert(i + 1, VIDEO_DEFAULT)
+            break
     cfg = tyro.cli(EvaluateConfig, args=args, prog="evaluate.py")
     from torchrl.envs import TransformedEnv
 
@@ -74,9 +94,14 @@ def main(args: list[str] | None = None) -> dict:
     for name in ("n_agents", "physics", "success"):
         if getattr(cfg, name) is not None:
             options[name] = getattr(cfg, name)
-    env = make_env(task, **options, num_envs=min(cfg.num_envs, cfg.episodes), seed=cfg.seed)
-    if cfg.malfunction > 0:
-        env = TransformedEnv(env, MalfunctionTransform(cfg.malfunction, seed=cfg.seed))
+
+    def build(num_envs: int, seed: int):
+        env = make_env(task, **options, num_envs=num_envs, seed=seed)
+        if cfg.malfunction > 0:
+            env = TransformedEnv(env, MalfunctionTransform(cfg.malfunction, seed=seed))
+        return env
+
+    env = build(min(cfg.num_envs, cfg.episodes), cfg.seed)
     run_dir = cfg.checkpoint if cfg.checkpoint.is_dir() else cfg.checkpoint.parent
     tag = f"n{options['n_agents']}-{options.get('physics', 'reference')}-p{cfg.malfunction:g}"
     if "success" in options:
@@ -90,6 +115,18 @@ def main(args: list[str] | None = None) -> dict:
     print(f"{out}.json: {cfg.episodes} episodes of <= {max_steps} actions: "
           + format_summary(summary, (*names, "abs_omega", "rod_distance", "torque",
                                      "touch_fraction", "performance")))
+    if cfg.video is not None:
+        from swarm_rl.video import record_episode, write_video
+
+        path = Path(f"{run_dir / f'video-{tag}'}.mp4") if cfg.video == VIDEO_DEFAULT else Path(cfg.video)
+        video_env = build(1, cfg.seed + 1_000)
+        episode = record_episode(policy, video_env, max_steps=max_steps, stride=cfg.video_stride,
+                                 deterministic=cfg.deterministic,
+                                 rod_length_um=video_env.params.rod_length_um)
+        write_video(episode.frames, path, fps=cfg.video_fps)
+        summary["video_frames"] = float(len(episode.frames))
+        print(f"{path}: {len(episode.frames)} frames, field of view "
+              f"{episode.view.extent_um:.0f} um")
     return summary
 
 

@@ -20,6 +20,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from swarm_rl import keys as K
 from swarm_rl.monitoring import transition_metrics
+from swarm_rl.video import ACTION_S, annotate, step_overlay, view_for
 
 STEP_METRICS = ("abs_omega", "rod_distance", "rod_centre_distance", "torque", "performance",
                 "touch_fraction", "reward", "team_reward")
@@ -28,7 +29,8 @@ STEP_METRICS = ("abs_omega", "rod_distance", "rod_centre_distance", "torque", "p
 
 @dataclass
 class EvalResult:
-    """Per-episode metrics (one dict per episode) and frames of the first env's first episode."""
+    """Per-episode metrics (one dict per episode) and frames of the first env's first episode
+    (at a fixed field of view, annotated: ``swarm_rl.video``)."""
 
     episodes: list[dict[str, float]]
     frames: list[np.ndarray] = field(default_factory=list)
@@ -77,6 +79,7 @@ def evaluate(
 
 def _one_round(policy, env, max_steps, want, frames, render_frames, render_stride):
     td = env.reset()
+    view = view_for(env, td) if frames is not None else None  # one field of view per episode
     B = env.batch_size.numel()
     active = torch.ones(B, dtype=torch.bool)
     sums: dict[str, torch.Tensor] = {}
@@ -97,7 +100,12 @@ def _one_round(policy, env, max_steps, want, frames, render_frames, render_strid
             ret += torch.where(active, metrics["reward"], 0.0)
         length += active.long()
         if frames is not None and len(frames) < render_frames and active[0] and t % render_stride == 0:
-            frames.append(np.asarray(env.render()))
+            if view is None:
+                frames.append(np.asarray(env.render()))
+            else:
+                lines = [f"action {t + 1} (t = {(t + 1) * ACTION_S:g} s)", *step_overlay(trans)]
+                frames.append(annotate(np.asarray(env.render(0, **view.render_kwargs())), view,
+                                       lines=lines))
         succ = trans.get(("next", K.SUCCESS), None)
         if succ is not None:
             has_success = True

@@ -182,6 +182,29 @@ class RunLogger:
             self._logger.experiment.add_images(name, np.stack(frames), global_step=step,
                                                dataformats="NHWC")
 
+    def video(self, name: str, frames: list[np.ndarray], step: int, *, fps: float = 4.0) -> None:
+        """Rendered RGB frames [H, W, 3] uint8 as a TensorBoard video: TorchRL's
+        ``TensorboardLogger.log_video`` when moviepy is installed, else the same animated-GIF
+        image summary that ``add_video`` writes, encoded with Pillow (TensorBoard's own
+        dependency)."""
+        if not frames:
+            return
+        import importlib.util
+
+        if importlib.util.find_spec("moviepy") is not None:
+            video = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)[None]  # [1, T, 3, H, W]
+            self._logger.log_video(name, video, step=step, fps=fps)
+            return
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        from swarm_rl.video import gif_bytes
+
+        h, w = frames[0].shape[:2]
+        image = Summary.Image(height=h, width=w, colorspace=3,
+                              encoded_image_string=gif_bytes(frames, fps=fps))
+        self._logger.experiment._get_file_writer().add_summary(
+            Summary(value=[Summary.Value(tag=name, image=image)]), step)
+
     def text(self, name: str, text: str) -> None:
         self._logger.experiment.add_text(name, text)
 

@@ -698,6 +698,7 @@ class _Run:
             self.logger.scalars("eval", result.summary(), step)
         if frames:
             self.logger.frames("eval/frames", result.frames, step)
+            self.logger.video("eval/video", result.frames, step)
 
 
 def _minibatches(n: int, size: int | None):
