@@ -227,6 +227,13 @@ def test_stream_refuses_a_remote_host_unless_allowed():
         ScannerServer(host="0.0.0.0")
 
 
+def test_hello_frame_matches_the_documented_bytes():
+    doc = ("53 52 4C 53 01 01 00 00 00 00 00 00 0B 00 00 00 00 00 00 00 00 00 F0 3F 6C 61 62 "
+           "87 9E 8D 6F")  # docs/rig_protocol.md, "A session, byte by byte"
+    assert encode_frame(MsgType.HELLO, 0, struct.pack("<d", 1.0) + b"lab") == bytes.fromhex(doc)
+    assert zlib.crc32(b"123456789") == 0xCBF43926  # the documented check value
+
+
 # ---------------------------------------------------------------------------------- bad scanner
 class FakeScanner:
     """Answers the HELLO correctly, then replies to the next message with ``reply(seq)`` bytes."""
