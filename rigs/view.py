@@ -271,7 +271,8 @@ def draw_overlay(frame, calibration, view_state: ViewState,
                  config: OverlayConfig = OverlayConfig()) -> np.ndarray:
     """Draw ``view_state`` over a camera frame -> a new BGR uint8 (H, W, 3) image.
 
-    ``frame``: (H, W) grey or (H, W, 3) BGR, uint8 (not modified). ``calibration``: anything with
+    ``frame``: (H, W) grey or (H, W, 3) BGR, uint8 or uint16 (shown full scale to full scale;
+    not modified). ``calibration``: anything with
     ``um_to_px(xy_um)`` mapping (..., 2) um to (..., 2) px (image x right, y down). Colours:
     :data:`COLOURS`. Spots are drawn last among the scene items so a spot is never hidden.
     """
@@ -279,6 +280,8 @@ def draw_overlay(frame, calibration, view_state: ViewState,
         raise TypeError(f"view_state: expected a ViewState, got {type(view_state).__name__}")
     if not isinstance(config, OverlayConfig):
         raise TypeError(f"config: expected an OverlayConfig, got {type(config).__name__}")
+    if isinstance(frame, np.ndarray) and frame.dtype == np.uint16:  # full scale to full scale
+        frame = ((frame.astype(np.uint32) + 128) // 257).astype(np.uint8)
     img = _bgr_copy(frame, "frame")
     h, w = img.shape[:2]
     s = max(h, w) / 1024.0 * config.text_scale  # text and HUD scale: 1 at 1024 px
@@ -670,6 +673,9 @@ class LiveView:
         except OSError as exc:
             raise OSError(f"live view: cannot listen on {config.host}:{config.port}: {exc}") from exc
         host, port = self._server.server_address[:2]
+        if not (config.host == "localhost" or _is_loopback(config.host)):
+            log.warning("live view: bound to %s, reachable from other machines (no authentication)",
+                        config.host)
         self.url = f"http://{f'[{host}]' if ':' in host else host}:{port}/"
         """The page's address (with the port the system picked when ``port`` was 0)."""
         self._encoder = threading.Thread(target=self._encode_loop, name="live-view-encoder", daemon=True)
@@ -781,6 +787,13 @@ class LiveView:
                     self._frames_encoded += 1
                 self._jpeg_seq = seq  # a failed frame is skipped, not retried
                 self._cond.notify_all()
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name other than localhost
+        return False
 
 
 def _encode(frame: np.ndarray, quality: int) -> bytes:

@@ -155,6 +155,14 @@ def test_overlay_makes_a_new_bgr_image_from_grey_or_bgr():
     assert (bgr == 7).all()
 
 
+def test_overlay_shows_uint16_frames_full_scale():
+    frame = np.full((H_PX, W_PX), 65535, np.uint16)
+    frame[:, : W_PX // 2] = 257 * 100
+    out = draw_overlay(frame, CAL, ViewState())
+    assert tuple(out[H_PX // 2, 10]) == (100, 100, 100)
+    assert tuple(out[H_PX // 2, W_PX - 10]) == (255, 255, 255)
+
+
 def test_status_text_is_drawn_top_left():
     plain = draw_overlay(_blank(0), CAL, ViewState())
     text = draw_overlay(_blank(0), CAL, ViewState(status_text="laser ON\nrobots 30"))
@@ -164,6 +172,7 @@ def test_status_text_is_drawn_top_left():
 
 @pytest.mark.parametrize("frame, error", [
     (np.zeros((10, 10), np.float32), TypeError),
+    (np.zeros((10, 10), np.int16), TypeError),
     (np.zeros((10, 10, 4), np.uint8), ValueError),
     (np.zeros((0, 10), np.uint8), ValueError),
     ([[0, 0]], TypeError),
