@@ -243,6 +243,13 @@ def view():
         yield v
 
 
+@pytest.fixture(scope="module")
+def shared_view():
+    """One view for the tests that only see publish() refuse input (closing costs a poll)."""
+    with LiveView() as v:
+        yield v
+
+
 def test_page_status_and_404(view):
     assert view.url.startswith("http://127.0.0.1:") and not view.url.endswith(":0/")
     status, headers, body = _get(view.url)
@@ -290,16 +297,16 @@ def test_stream_before_any_frame_shows_the_placeholder(view):
     ({"last_warning": 3}, TypeError, "last_warning"),
     ([("laser_on", True)], TypeError, "mapping"),
 ])
-def test_publish_rejects_bad_status(view, status, error, match):
+def test_publish_rejects_bad_status(shared_view, status, error, match):
     with pytest.raises(error, match=match):
-        view.publish(None, status)
+        shared_view.publish(None, status)
 
 
 @pytest.mark.parametrize("frame", [np.zeros((4, 4, 3), np.float64), np.zeros((4, 4, 2), np.uint8),
                                    np.zeros((0, 4, 3), np.uint8), "frame"])
-def test_publish_rejects_bad_frames(view, frame):
+def test_publish_rejects_bad_frames(shared_view, frame):
     with pytest.raises(ValueError, match="frame_bgr"):
-        view.publish(frame, {})
+        shared_view.publish(frame, {})
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -319,8 +326,8 @@ def test_config_rejects_unknown_options():
         LiveViewConfig(prot=8000)
 
 
-def test_a_taken_port_is_a_clear_error(view):
-    port = int(view.url.rsplit(":", 1)[1].strip("/"))
+def test_a_taken_port_is_a_clear_error(shared_view):
+    port = int(shared_view.url.rsplit(":", 1)[1].strip("/"))
     with pytest.raises(OSError, match=f"127.0.0.1:{port}"):
         LiveView(LiveViewConfig(port=port))
 
