@@ -56,7 +56,7 @@ COLOURS: Mapping[str, tuple[int, int, int]] = types.MappingProxyType({
     "progress": (0, 170, 255),      # orange bar: time within the action period
     "progress_bg": (70, 70, 70),    # grey: the rest of the bar
     "text": (255, 255, 255),        # white: status text and scale bar
-    "shadow": (0, 0, 0),            # black: outline under all text for contrast
+    "shadow": (0, 0, 0),            # black at 50%: the box under all text for contrast
 })
 """Overlay colours, BGR (OpenCV order), by what they mark."""
 
@@ -261,9 +261,15 @@ def scale_bar_um(px_per_um: float, width_px: int) -> float:
 
 
 def _text(img, text: str, org_px, scale: float, colour, thickness: int):
-    """Text with a black outline so it reads on any background (org: bottom-left, int px)."""
+    """Text on a half-dark box so it reads on any background (org: bottom-left, px)."""
     org = (int(round(org_px[0])), int(round(org_px[1])))
-    cv2.putText(img, text, org, _TEXT_FONT, scale, COLOURS["shadow"], thickness + 2, cv2.LINE_AA)
+    (tw, th), base = cv2.getTextSize(text, _TEXT_FONT, scale, thickness)
+    pad = max(1, thickness)
+    x0, y0 = max(org[0] - pad, 0), max(org[1] - th - pad, 0)
+    x1, y1 = min(org[0] + tw + pad, img.shape[1]), min(org[1] + base + pad, img.shape[0])
+    if x1 > x0 and y1 > y0:
+        roi = img[y0:y1, x0:x1]
+        roi[...] = (roi + np.array(COLOURS["shadow"], np.uint16)) // 2  # the shadow at 50%
     cv2.putText(img, text, org, _TEXT_FONT, scale, colour, thickness, cv2.LINE_AA)
 
 
@@ -384,7 +390,7 @@ def _draw_labels(img, vs: ViewState, rows, centre_px, radius_px, s: float):
         owned = vs.spot_power_uw[vs.spot_owner == i]
         if len(owned):
             text = "/".join(f"{p:.1f}" for p in owned) + " uW"
-            _text(img, text, (x_px, y_px + line_px), scale, COLOURS["power"], thick)
+            _text(img, text, (x_px, y_px + line_px), 0.85 * scale, COLOURS["power"], thick)
 
 
 def _draw_hud(img, calibration, vs: ViewState, s: float):
