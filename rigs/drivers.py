@@ -181,6 +181,10 @@ class _Driver:
         self._last = SpotPattern.empty()
         self._lock = threading.RLock()
         self._closed = False
+        self._off_epoch = 0  # bumped by every off: a send overtaken by an off does not count
+        self.off_wait_s = 1.0
+        """Longest wait of ``off`` for a send in progress in another thread before it aborts
+        the device connection instead, s."""
         self.schedule: ScanSchedule | None = None
         """Schedule of the pattern in force (None when off)."""
         self.sent_at_s: float | None = None
@@ -212,13 +216,17 @@ class _Driver:
                 raise DriverError(f"{type(self).__name__} is closed")
             realised, schedule, spots_dev = self.prepare(pattern)
             t_s = self.clock.now_s()
+            epoch = self._off_epoch
             self._emit(realised, schedule, spots_dev, t_s)
+            if self._off_epoch != epoch:
+                raise DriverError("switched off from another thread during the send")
             self._last, self.schedule, self.sent_at_s = realised, schedule, t_s
             return realised
 
     def off(self) -> None:
+        self._off_epoch += 1
         # bounded wait for a send in progress (a stream send ends within its ack deadline)
-        locked = self._lock.acquire(timeout=self._off_wait_s())
+        locked = self._lock.acquire(timeout=self.off_wait_s)
         try:
             if not locked:
                 self._abort()
@@ -258,9 +266,6 @@ class _Driver:
 
     def _release(self) -> None:
         """Free the device after the final off."""
-
-    def _off_wait_s(self) -> float:
-        return 1.0
 
 
 class MemoryDriver(_Driver):
@@ -569,6 +574,7 @@ class StreamDriver(_Driver):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"StreamDriver.{key} must be a finite number > 0, got {value!r}")
         self.ack_timeout_s = float(ack_timeout_s)
+        self.off_wait_s = 2.0 * self.ack_timeout_s + 0.5  # a send ends within its ack deadline
         self._seq = 0
         self._peer_seq = 0
         self._broken: str | None = None
@@ -659,6 +665,3 @@ class StreamDriver(_Driver):
                 sock.close()
             except OSError:
                 pass
-
-    def _off_wait_s(self) -> float:
-        return 2.0 * self.ack_timeout_s + 0.5

@@ -17,7 +17,8 @@ Exit paths (each has a test in ``tests/rigs/test_safety.py``; the driver-side on
    found by ``check`` on the injected clock -> off, ``WatchdogTimeout``;
 10. watchdog: the loop stalls (no ``heartbeat`` within ``stall_deadline_s``) -> off, ``WatchdogTimeout``;
 11. watchdog thread (optional, for the real clock): the loop is stuck and calls nothing -> the
-    thread switches off; the next call into the interlock raises ``WatchdogTimeout``;
+    thread switches off (a send hung in the loop's thread is aborted by closing the device
+    connection); the next call into the interlock raises ``WatchdogTimeout``;
 12. ``driver.off`` itself fails -> ``driver.close`` as the fallback, the error logged (re-raised on
     an otherwise clean exit);
 13. after a trip the interlock refuses to send (``InterlockTripped``): the laser stays off.

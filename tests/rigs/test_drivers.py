@@ -211,6 +211,30 @@ def test_stream_late_acknowledgement_raises_and_the_beam_goes_off(caplog):
         driver.close()
 
 
+def test_stream_off_from_another_thread_aborts_a_hung_send():
+    with ScannerServer(lifetime_s=20.0, withhold_acks_after=2) as server:
+        driver = StreamDriver(VirtualClock(), server.address[1], ack_timeout_s=10.0)
+        driver.send(two_robots())
+        driver.off_wait_s = 0.05  # do not wait the 20 s a hung send may take
+        errors = []
+
+        def hung_send():
+            try:
+                driver.send(two_robots())  # never acknowledged
+            except DriverError as err:
+                errors.append(err)
+
+        sender = threading.Thread(target=hung_send)
+        sender.start()
+        assert server.wait_for(lambda s: s.acks_sent == 2 and len(s.events) == 3)  # it arrived
+        driver.off()  # e.g. the watchdog thread: the lock is held by the hung send
+        sender.join(timeout=5.0)
+        assert not sender.is_alive() and errors  # the send failed at once, it did not wait 10 s
+        assert driver.last_pattern.is_off
+        assert server.wait_for(lambda s: not s.laser_on and s.connections_served == 1)
+        driver.close()
+
+
 def test_stream_scanner_rejection_is_an_error(scanner):
     driver = StreamDriver(VirtualClock(), scanner.address[1], ack_timeout_s=ACK_S,
                           transform=DeviceTransform())
