@@ -264,8 +264,9 @@ def run_action(loop: ActionLoop, lock, frames: Iterable, actions) -> int:
     """Run one action period: ``frames`` yields (t_s, poses_um (N, 3), present (N,)) tracking
     frames on the interlock's clock; each frame's pattern goes out through ``lock`` (an active
     ``rigs.safety.Interlock``). Stops at the first frame at or after the period's end (that
-    frame's pattern is not sent: the next action's first frame replaces it). Returns the number
-    of frames used. Any error propagates; the interlock switches the laser off."""
+    frame's pattern is not sent: the next action's first frame replaces it), so an action lasts
+    whole frames (10 s at 0.3 s frames: 10.2 s). Returns the number of frames used. Any error
+    propagates; the interlock switches the laser off."""
     source = iter(frames)
     try:
         t_s, poses_um, present = next(source)
