@@ -275,3 +275,24 @@ def test_run_action_frames_stop_coming_trips_the_watchdog():
         with lock:
             run_action(ActionLoop(1), lock, stale_frames(), np.array([1]))
     assert driver.last_pattern.is_off
+
+
+def test_run_action_over_the_stream_to_the_scanner_and_recorded(tmp_path):
+    from swarm_rl.rigs.drivers import RecordingDriver, StreamDriver, replay
+    from swarm_rl.rigs.scanner_stub import ScannerServer
+
+    clock = VirtualClock()
+    with ScannerServer(lifetime_s=20.0) as server:
+        stream = StreamDriver(clock, server.address[1], ack_timeout_s=0.5)  # 0.5 s: loaded machine
+        driver = RecordingDriver(tmp_path / "laser.jsonl", clock, inner=stream)
+        with Interlock(driver, clock, InterlockConfig(tracking_period_s=DT, handle_signals=False)) as lock:
+            run_action(ActionLoop(1, ControlConfig(action_period_s=1.5)), lock,
+                       scripted_frames(clock, 100), np.array([1]))
+            assert server.laser_on and len(server.spots) == 1
+        assert not server.laser_on and driver.last_pattern.is_off
+        driver.close()
+        assert server.wait_for(lambda s: s.connections_served == 1)
+    sent = [e[0] for e in server.events if e[2] == "OK"]
+    assert sent == ["HELLO", "OFF"] + ["PATTERN"] * 5 + ["OFF", "OFF", "BYE"]
+    events = [e.event for e in replay(tmp_path / "laser.jsonl")]
+    assert events == ["off"] + ["pattern"] * 5 + ["off", "close"]
