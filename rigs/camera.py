@@ -1,0 +1,376 @@
+"""The synthetic bright-field microscope camera: films a physical state through a Calibration.
+
+Janus robots (bright silica discs with a dark carbon-cap half), rods (dark 6 x 100 um
+ellipsoids), obstacles, dust and demixing halos are drawn as optical densities, then blurred
+(defocus), lit unevenly (gradient and vignetting) and exposed with shot and read noise.
+Tests film known states with it and the emulator films its physics with it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Literal, get_args
+
+import cv2
+import numpy as np
+
+from swarm_rl.rigs.calibration import Calibration
+
+__all__ = ["CameraConfig", "MicroscopeCamera"]
+
+Dtype = Literal["uint8", "uint16"]
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """How the synthetic microscope renders; defaults resemble a 10-20x bright-field image."""
+
+    robot_diameter_um: float = 6.0
+    """Diameter of a Janus robot (silica sphere), um."""
+    rod_length_um: float = 100.0
+    """Length of the rod's ellipsoid (tip to tip), um (the physics' bead line is 96 um)."""
+    rod_width_um: float = 6.0
+    """Width of the rod's ellipsoid, um."""
+    obstacle_diameter_um: float = 3.0
+    """Diameter of the dark disc drawn at each obstacle point, um (bead walls overlap)."""
+    cap_trails: bool = True
+    """The carbon cap sits on the trailing half (behind the heading); False: on the leading half.
+    Must match ``TrackingConfig.cap_trails`` of the tracker that reads these frames."""
+    body_brightness: float = 0.30
+    """Relative brightening of the uncoated half at the sphere's centre (lensing), > -1."""
+    rim_transmission: float = 0.6
+    """Transmission of the dark refraction ring at the sphere's outline (1 = no ring), (0, 1]."""
+    cap_transmission: float = 0.35
+    """Transmission of the carbon-coated half, in (0, 1]."""
+    rod_transmission: float = 0.45
+    """Transmission along the rod's axis, in (0, 1]."""
+    obstacle_transmission: float = 0.40
+    """Transmission of an obstacle disc, in (0, 1]."""
+    size_jitter: float = 0.03
+    """Relative standard deviation of the robots' diameters (fixed per robot index), >= 0."""
+    contrast_jitter: float = 0.10
+    """Relative standard deviation of each robot's cap darkness and body brightness, >= 0."""
+    defocus_sigma_um: float = 0.6
+    """Standard deviation of the Gaussian defocus blur, um (0 = sharp)."""
+    background_e: float = 3000.0
+    """Photo-electrons per pixel of the unobstructed background at the field centre (sets shot
+    noise: relative noise 1/sqrt(background_e))."""
+    read_noise_e: float = 6.0
+    """Read noise, electrons RMS per pixel."""
+    background_level: float = 0.62
+    """Background at the field centre as a fraction of the dtype's full scale, in (0, 1)."""
+    dtype: Dtype = "uint8"
+    """Output pixel type."""
+    gradient: float = 0.12
+    """Relative illumination change from one side of the field to the other, in [0, 1)."""
+    gradient_angle_rad: float = 0.6
+    """Direction of the illumination gradient in the image, rad."""
+    vignetting: float = 0.20
+    """Relative darkening at the field corners (quadratic fall-off), in [0, 1)."""
+    dust: int = 0
+    """Number of static dust specks (dark out-of-focus blobs, 1-4 um), >= 0."""
+    halo_contrast: float = 0.0
+    """Brightening of the demixing ring around driven robots (0 = no halo), >= 0."""
+    halo_radius_um: float = 5.5
+    """Radius of the demixing ring, um."""
+    halo_width_um: float = 1.2
+    """Standard deviation of the ring's radial profile, um."""
+
+    def __post_init__(self) -> None:
+        for name in ("robot_diameter_um", "rod_length_um", "rod_width_um", "obstacle_diameter_um",
+                     "background_e", "halo_radius_um", "halo_width_um"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"CameraConfig.{name} must be a positive number, got {v!r}")
+        for name in ("size_jitter", "contrast_jitter", "defocus_sigma_um", "read_noise_e",
+                     "halo_contrast"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"CameraConfig.{name} must be a finite number >= 0, got {v!r}")
+        for name, lo, hi in (("cap_transmission", 0.0, 1.0), ("rim_transmission", 0.0, 1.0), ("rod_transmission", 0.0, 1.0),
+                             ("obstacle_transmission", 0.0, 1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo < v <= hi):
+                raise ValueError(f"CameraConfig.{name} must be in ({lo}, {hi}], got {v!r}")
+        for name in ("background_level", "gradient", "vignetting"):
+            v = getattr(self, name)
+            lo_ok = v > 0 if name == "background_level" else v >= 0
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo_ok and v < 1):
+                raise ValueError(f"CameraConfig.{name} must be in [0, 1) (background_level > 0), got {v!r}")
+        if not (isinstance(self.body_brightness, (int, float)) and self.body_brightness > -1
+                and math.isfinite(self.body_brightness)):
+            raise ValueError(f"CameraConfig.body_brightness must be a number > -1, got {self.body_brightness!r}")
+        if not isinstance(self.gradient_angle_rad, (int, float)) or not math.isfinite(self.gradient_angle_rad):
+            raise ValueError(f"CameraConfig.gradient_angle_rad must be finite, got {self.gradient_angle_rad!r}")
+        if self.dtype not in get_args(Dtype):
+            raise ValueError(f"CameraConfig.dtype must be one of {get_args(Dtype)}, got {self.dtype!r}")
+        if isinstance(self.dust, bool) or not isinstance(self.dust, int) or self.dust < 0:
+            raise ValueError(f"CameraConfig.dust must be an int >= 0, got {self.dust!r}")
+        if not isinstance(self.cap_trails, bool):
+            raise TypeError(f"CameraConfig.cap_trails must be a bool, got {self.cap_trails!r}")
+
+    @classmethod
+    def option_names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+
+def _state(name: str, value, last: int) -> np.ndarray:
+    arr = np.asarray(value if value is not None else np.zeros((0, last)))
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real numeric array of shape (n, {last}), got dtype {arr.dtype}")
+    if arr.size == 0:
+        arr = arr.reshape(0, last)
+    if arr.ndim != 2 or arr.shape[1] != last:
+        raise ValueError(f"{name} must have shape (n, {last}), got {arr.shape}")
+    arr = arr.astype(np.float64)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+class MicroscopeCamera:
+    """A deterministic synthetic bright-field camera.
+
+    Args:
+        calibration: the px <-> um transform the frames are filmed through.
+        shape_px: (H, W) frame size in pixels.
+        config: appearance, optics and noise (:class:`CameraConfig`).
+        seed: seeds the per-robot appearance, the dust and the noise; the k-th call of
+            :meth:`render` with the same inputs gives the same frame for the same seed.
+    """
+
+    _POOL_FRAMES = 4  # noise pool size, in frames
+    _REFRESH = 8  # one 1/_REFRESH of the pool is redrawn per frame
+
+    def __init__(self, calibration: Calibration, shape_px=(1024, 1024), config: CameraConfig | None = None,
+                 seed: int = 0):
+        if not isinstance(calibration, Calibration):
+            raise TypeError(f"calibration must be a Calibration, got {type(calibration).__name__}")
+        config = CameraConfig() if config is None else config
+        if not isinstance(config, CameraConfig):
+            raise TypeError(f"config must be a CameraConfig, got {type(config).__name__}")
+        if (len(tuple(shape_px)) != 2 or any(isinstance(s, bool) or not isinstance(s, (int, np.integer))
+                                            or s < 16 for s in shape_px)):
+            raise ValueError(f"shape_px must be (H, W) integers >= 16, got {shape_px!r}")
+        self.calibration = calibration
+        self.config = config
+        self.shape_px = (int(shape_px[0]), int(shape_px[1]))
+        self.seed = int(seed)
+        self._rng = np.random.default_rng([self.seed, 0])
+        h, w = self.shape_px
+        s = calibration.um_per_px
+        self._r_px = 0.5 * config.robot_diameter_um / s
+        self._pad = int(math.ceil(self._r_px * (1 + 4 * config.size_jitter) + 2))
+        self._offsets = np.arange(-self._pad, self._pad + 1, dtype=np.float32)
+        self._appearance = np.zeros((0, 3))  # per robot index: size factor, cap and body factors
+        self._full = 255.0 if config.dtype == "uint8" else 65535.0
+        self._gain = config.background_level * self._full / config.background_e  # counts per e-
+        self._signal_e = (config.background_e * self._illumination()).astype(np.float32)
+        self._static_od = self._dust() if config.dust else None
+        sigma = config.defocus_sigma_um / s
+        self._ksize = 2 * int(math.ceil(2.5 * sigma)) + 1 if sigma > 0 else 0
+        self._sigma_px = sigma
+        n = h * w
+        self._pool = self._rng.standard_normal(self._POOL_FRAMES * n, dtype=np.float32)
+        self._refresh_at = 0
+
+    # ------------------------------------------------------------------ public
+    def render(self, robots_um, rods_um=None, obstacles_um=None, driven=None) -> np.ndarray:
+        """Film one frame.
+
+        Args:
+            robots_um: (N, 3) x_um, y_um, theta_rad (heading, CCW).
+            rods_um: (R, 3) X_um, Y_um, phi_rad (axis angle) or None.
+            obstacles_um: (K, 2) obstacle points, um, or None.
+            driven: (N,) bool, robots the laser drives now (drawn with a demixing halo when
+                ``halo_contrast`` > 0), or None.
+
+        Returns (H, W) uint8 or uint16 frame.
+        """
+        robots = _state("robots_um", robots_um, 3)
+        rods = _state("rods_um", rods_um, 3)
+        obstacles = _state("obstacles_um", obstacles_um, 2)
+        if driven is not None:
+            driven = np.asarray(driven)
+            if driven.shape != (len(robots),) or driven.dtype != bool:
+                raise ValueError(f"driven must be a bool array of shape ({len(robots)},), "
+                                 f"got {driven.dtype} {driven.shape}")
+        od = np.zeros(self.shape_px, np.float32)
+        if self._static_od is not None:
+            od += self._static_od
+        for rod in rods:
+            self._add_rod(od, rod)
+        if len(obstacles):
+            self._add_obstacles(od, obstacles)
+        if len(robots):
+            self._add_robots(od, robots)
+            if driven is not None and self.config.halo_contrast > 0 and driven.any():
+                self._add_halos(od, robots[driven])
+        return self._expose(od)
+
+    def robot_radii_px(self, n: int) -> np.ndarray:
+        """(n,) radii in px of robots 0..n-1 (their fixed size jitter)."""
+        return self._r_px * self._robot_appearance(n)[:, 0]
+
+    # ------------------------------------------------------------------ drawing
+    def _robot_appearance(self, n: int) -> np.ndarray:
+        if len(self._appearance) < n:
+            cfg = self.config
+            rng = np.random.default_rng([self.seed, 1, n])
+            extra = n - len(self._appearance)
+            new = np.stack([1 + cfg.size_jitter * np.clip(rng.standard_normal(extra), -3, 3),
+                            1 + cfg.contrast_jitter * np.clip(rng.standard_normal(extra), -2, 2),
+                            1 + cfg.contrast_jitter * np.clip(rng.standard_normal(extra), -2, 2)], -1)
+            self._appearance = np.concatenate([self._appearance, new])
+        return self._appearance[:n]
+
+    def _patches(self, centres_px: np.ndarray):
+        """Integer patch origins (n, 2) and offsets of every patch pixel from each centre."""
+        origin = np.floor(centres_px).astype(np.int64) - self._pad
+        frac = (centres_px - origin).astype(np.float32)  # centre inside the patch, px
+        dx = self._offsets[None, None, :] + self._pad - frac[:, 0, None, None]
+        dy = self._offsets[None, :, None] + self._pad - frac[:, 1, None, None]
+        return origin, dx, dy
+
+    def _add_robots(self, od: np.ndarray, robots: np.ndarray) -> None:
+        cfg = self.config
+        n = len(robots)
+        look = self._robot_appearance(n)
+        c_px = self.calibration.um_to_px(robots[:, :2])
+        heading_px = self.calibration.angle_um_to_px(robots[:, 2])
+        cap_dir = np.where(cfg.cap_trails, heading_px + np.pi, heading_px)
+        origin, dx, dy = self._patches(c_px)  # (n, P, P)
+        r = (self._r_px * look[:, 0]).astype(np.float32)[:, None, None]
+        d = np.sqrt(dx * dx + dy * dy)
+        inside = np.clip(r - d + 0.5, 0.0, 1.0)  # 1-px anti-aliased edge
+        along = (dx * np.cos(cap_dir).astype(np.float32)[:, None, None]
+                 + dy * np.sin(cap_dir).astype(np.float32)[:, None, None])
+        w_cap = np.clip(0.5 + along, 0.0, 1.0)
+        rho2 = np.minimum(d * d / (r * r), 1.0)
+        body_gain = (cfg.body_brightness * look[:, 2]).astype(np.float32)[:, None, None]
+        body_od = -np.log1p(body_gain * (0.6 + 0.4 * (1.0 - rho2)))  # bright lens-like dome
+        cap_od = (-math.log(cfg.cap_transmission) * look[:, 1]).astype(np.float32)[:, None, None]
+        rim = np.exp(-0.5 * ((d - (r - 0.9)) / 0.6) ** 2) * np.float32(-math.log(cfg.rim_transmission))
+        sprite = inside * (body_od * (1.0 - w_cap) + cap_od * w_cap + rim)
+        _blit(od, sprite, origin)
+
+    def _add_obstacles(self, od: np.ndarray, obstacles: np.ndarray) -> None:
+        r = 0.5 * self.config.obstacle_diameter_um / self.calibration.um_per_px
+        c_px = self.calibration.um_to_px(obstacles)
+        pad = int(math.ceil(r + 2))
+        origin = np.floor(c_px).astype(np.int64) - pad
+        off = np.arange(-pad, pad + 1, dtype=np.float32) + pad
+        frac = (c_px - origin).astype(np.float32)
+        dx = off[None, None, :] - frac[:, 0, None, None]
+        dy = off[None, :, None] - frac[:, 1, None, None]
+        cover = np.clip(r - np.sqrt(dx * dx + dy * dy) + 0.5, 0.0, 1.0)
+        acc = np.zeros_like(od)
+        _blit(acc, cover, origin, combine=np.maximum)  # overlapping wall beads: one dark wall
+        od += acc * np.float32(-math.log(self.config.obstacle_transmission))
+
+    def _add_halos(self, od: np.ndarray, robots: np.ndarray) -> None:
+        cfg = self.config
+        s = self.calibration.um_per_px
+        rh, wh = cfg.halo_radius_um / s, cfg.halo_width_um / s
+        pad = int(math.ceil(rh + 3 * wh))
+        c_px = self.calibration.um_to_px(robots[:, :2])
+        origin = np.floor(c_px).astype(np.int64) - pad
+        off = np.arange(-pad, pad + 1, dtype=np.float32) + pad
+        frac = (c_px - origin).astype(np.float32)
+        dx = off[None, None, :] - frac[:, 0, None, None]
+        dy = off[None, :, None] - frac[:, 1, None, None]
+        ring = np.exp(-0.5 * ((np.sqrt(dx * dx + dy * dy) - rh) / wh) ** 2)
+        _blit(od, (-math.log1p(cfg.halo_contrast) * ring).astype(np.float32), origin)
+
+    def _add_rod(self, od: np.ndarray, rod: np.ndarray) -> None:
+        cfg = self.config
+        s = self.calibration.um_per_px
+        a, b = 0.5 * cfg.rod_length_um / s, 0.5 * cfg.rod_width_um / s
+        c = self.calibration.um_to_px(rod[:2])
+        phi = float(self.calibration.angle_um_to_px(rod[2]))
+        h, w = self.shape_px
+        ext = a + b + 2
+        x0, x1 = max(int(c[0] - ext), 0), min(int(c[0] + ext) + 2, w)
+        y0, y1 = max(int(c[1] - ext), 0), min(int(c[1] + ext) + 2, h)
+        if x0 >= x1 or y0 >= y1:
+            return
+        xs = np.arange(x0, x1, dtype=np.float32) - np.float32(c[0])
+        ys = np.arange(y0, y1, dtype=np.float32) - np.float32(c[1])
+        cp, sp = np.float32(math.cos(phi)), np.float32(math.sin(phi))
+        u = xs[None, :] * cp + ys[:, None] * sp
+        v = -xs[None, :] * sp + ys[:, None] * cp
+        rho = np.sqrt((u / a) ** 2 + (v / b) ** 2)
+        # edge anti-aliasing over ~1 px in the short direction; thickness of an ellipsoid inside
+        inside = np.clip((1.0 - rho) * b + 0.5, 0.0, 1.0)
+        thick = np.sqrt(np.clip(1.0 - rho * rho, 0.0, 1.0))
+        od[y0:y1, x0:x1] += np.float32(-math.log(cfg.rod_transmission)) * inside * (0.5 + 0.5 * thick)
+
+    # ------------------------------------------------------------------ optics and sensor
+    def _illumination(self) -> np.ndarray:
+        cfg = self.config
+        h, w = self.shape_px
+        y = (np.arange(h, dtype=np.float64) - (h - 1) / 2) / ((h - 1) / 2)
+        x = (np.arange(w, dtype=np.float64) - (w - 1) / 2) / ((w - 1) / 2)
+        g = np.cos(cfg.gradient_angle_rad) * x[None, :] + np.sin(cfg.gradient_angle_rad) * y[:, None]
+        r2 = (x[None, :] ** 2 + y[:, None] ** 2) / 2.0
+        return (1.0 + 0.5 * cfg.gradient * g) * (1.0 - cfg.vignetting * r2)
+
+    def _dust(self) -> np.ndarray:
+        h, w = self.shape_px
+        rng = np.random.default_rng([self.seed, 2])
+        s = self.calibration.um_per_px
+        od = np.zeros((h, w), np.float32)
+        for _ in range(self.config.dust):
+            r = rng.uniform(1.0, 4.0) / s
+            cx, cy = rng.uniform(0, w), rng.uniform(0, h)
+            amp = rng.uniform(0.1, 0.35)
+            pad = int(3 * r) + 2
+            x0, x1 = max(int(cx) - pad, 0), min(int(cx) + pad + 1, w)
+            y0, y1 = max(int(cy) - pad, 0), min(int(cy) + pad + 1, h)
+            xx = np.arange(x0, x1) - cx
+            yy = np.arange(y0, y1) - cy
+            d2 = (xx[None, :] ** 2 + yy[:, None] ** 2) / (r * r)
+            od[y0:y1, x0:x1] += (amp * np.exp(-0.5 * d2 * d2)).astype(np.float32)
+        return od
+
+    def _noise(self) -> np.ndarray:
+        """(H, W) standard normal noise: a fresh window of a pool of i.i.d. draws, one eighth of
+        which is redrawn every frame (pixels within a frame are independent)."""
+        n = self.shape_px[0] * self.shape_px[1]
+        chunk = len(self._pool) // self._REFRESH
+        a = self._refresh_at * chunk
+        self._pool[a:a + chunk] = self._rng.standard_normal(chunk, dtype=np.float32)
+        self._refresh_at = (self._refresh_at + 1) % self._REFRESH
+        start = int(self._rng.integers(0, len(self._pool) - n + 1))
+        return self._pool[start:start + n].reshape(self.shape_px)
+
+    def _expose(self, od: np.ndarray) -> np.ndarray:
+        t = cv2.exp(-od)
+        if self._ksize:
+            t = cv2.GaussianBlur(t, (self._ksize, self._ksize), self._sigma_px)
+        e = cv2.multiply(t, self._signal_e)
+        sigma = cv2.sqrt(e + np.float32(self.config.read_noise_e ** 2))
+        e += sigma * self._noise()
+        counts = e * np.float32(self._gain)
+        if self.config.dtype == "uint8":
+            return cv2.convertScaleAbs(np.maximum(counts, 0.0, out=counts))  # rounds, saturates at 255
+        np.clip(counts + 0.5, 0.0, self._full, out=counts)
+        return counts.astype(np.uint16)
+
+
+def _blit(target: np.ndarray, sprites: np.ndarray, origin: np.ndarray, combine=None) -> None:
+    """Add (or combine) sprites (n, P, P) into target at integer origins (n, 2) x, y; clipped."""
+    h, w = target.shape
+    p = sprites.shape[-1]
+    for k in range(len(sprites)):  # a loop over objects, each a whole-patch operation
+        x0, y0 = int(origin[k, 0]), int(origin[k, 1])
+        ax, ay = max(x0, 0), max(y0, 0)
+        bx, by = min(x0 + p, w), min(y0 + p, h)
+        if ax >= bx or ay >= by:
+            continue
+        patch = sprites[k, ay - y0:by - y0, ax - x0:bx - x0]
+        if combine is None:
+            target[ay:by, ax:bx] += patch
+        else:
+            combine(target[ay:by, ax:bx], patch, out=target[ay:by, ax:bx])
