@@ -1,0 +1,762 @@
+"""Tracking: Janus robots and rods found in bright-field frames, and their identities over time.
+
+:func:`detect` turns one grayscale frame into positions and orientations in um (through a
+:class:`~swarm_rl.rigs.calibration.Calibration`); :class:`Tracker` links detections frame to
+frame into a fixed slot table that the rig's control loop and the policy read.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field, fields
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from swarm_rl.rigs.calibration import Calibration
+
+__all__ = ["TrackingConfig", "Detections", "detect", "Tracker", "TrackState", "TrackEvent",
+           "TrackingWarning"]
+
+
+class TrackingWarning(UserWarning):
+    """A frame or a detection the tracker does not trust (dark, saturated, bubble, rod at the
+    edge, more robots than slots, an ambiguous link)."""
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """How :func:`detect` reads a frame. Sizes are physical (um); the calibration gives px."""
+
+    robot_diameter_um: float = 6.0
+    """Diameter of a robot, um."""
+    rod_length_um: float = 100.0
+    """Length of a rod, um (used to recognise rods; their centre does not depend on it)."""
+    rod_width_um: float = 6.0
+    """Width of a rod, um."""
+    cap_trails: bool = True
+    """Whether the dark carbon cap trails the motion: the heading then points from the cap's
+    centre through the sphere's centre. False: the heading points towards the cap. A property
+    of the particles (which side the laser-heated cap pushes); check it once per batch of
+    particles by driving one robot forward and watching which half leads."""
+    background_degree: int = 4
+    """Total degree of the 2-D polynomial fitted to the illumination (flat-field), 0-6."""
+    background_block_px: int = 16
+    """Block size of the low-resolution image the illumination is fitted on, px."""
+    edge_snr: float = 4.0
+    """Gradient magnitude counted as an edge, in multiples of the frame's gradient noise."""
+    min_edge: float = 0.015
+    """Lowest gradient counted as an edge, relative intensity per px (floors edge_snr on very
+    clean frames)."""
+    min_votes: float = 0.3
+    """Edge votes a robot needs at its centre, as a fraction of what a whole, isolated disc gets
+    (its circumference times a 3 px wide edge)."""
+    min_cap_contrast: float = 0.15
+    """Darkness difference between the capped and the uncapped half (fractions of the local
+    background) a robot needs; also what a confident orientation needs."""
+    min_body_contrast: float = 0.03
+    """Mean brightening of the uncapped half over the background a robot needs (bright-field
+    silica is brighter than the background; set it below -1 to switch the test off)."""
+    refine_iterations: int = 3
+    """Iterations of the sub-pixel centre refinement."""
+    rod_threshold: float = 0.15
+    """Darkness (1 - I / background) above which a pixel may belong to a rod."""
+    min_quality: float = 0.5
+    """Detections below this quality (0-1) are reported with a TrackingWarning."""
+    bubble_area_robots: float = 12.0
+    """A dark region larger than this many robot areas that is not rod-shaped is a bubble or
+    debris: robots on or next to it are flagged low quality."""
+
+    def __post_init__(self) -> None:
+        for name in ("robot_diameter_um", "rod_length_um", "rod_width_um", "edge_snr", "min_edge",
+                     "bubble_area_robots"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"TrackingConfig.{name} must be a positive number, got {v!r}")
+        for name, lo, hi in (("min_votes", 0.0, 1.0), ("min_cap_contrast", 0.0, 2.0),
+                             ("rod_threshold", 0.0, 1.0), ("min_quality", 0.0, 1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo <= v <= hi):
+                raise ValueError(f"TrackingConfig.{name} must be in [{lo}, {hi}], got {v!r}")
+        v = self.min_body_contrast
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"TrackingConfig.min_body_contrast must be a finite number, got {v!r}")
+        for name, lo, hi in (("background_degree", 0, 6), ("background_block_px", 4, 256),
+                             ("refine_iterations", 1, 20)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not (lo <= v <= hi):
+                raise ValueError(f"TrackingConfig.{name} must be an int in [{lo}, {hi}], got {v!r}")
+        if not isinstance(self.cap_trails, bool):
+            raise TypeError(f"TrackingConfig.cap_trails must be a bool, got {self.cap_trails!r}")
+
+    @classmethod
+    def option_names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+
+@dataclass
+class Detections:
+    """What one frame shows, in the um frame of the calibration.
+
+    Attributes:
+        robots_um: (K, 3) float64 x_um, y_um, theta_rad (heading, CCW, (-pi, pi]).
+        robot_quality: (K,) float64 in [0, 1]; below ``min_quality`` the detection is doubtful
+            (a weak cap, a partly hidden disc, next to a bubble or the frame edge).
+        rods_um: (R, 3) float64 X_um, Y_um, phi_rad (axis angle modulo pi, in [0, pi)).
+        rod_quality: (R,) float64 in [0, 1] (low: the rod leaves the field or is hidden).
+        robots_px: (K, 2) x_px, y_px of the robots (for drawing; control uses ``robots_um``).
+        warnings: the messages issued for this frame.
+    """
+
+    robots_um: np.ndarray
+    robot_quality: np.ndarray
+    rods_um: np.ndarray
+    rod_quality: np.ndarray
+    robots_px: np.ndarray
+    warnings: tuple[str, ...] = ()
+
+    @classmethod
+    def empty(cls, messages: tuple[str, ...] = ()) -> "Detections":
+        return cls(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)),
+                   messages)
+
+
+# ====================================================================================== frames
+def _as_frame(frame) -> tuple[np.ndarray, float | None]:
+    """Validate a frame -> (float32 (H, W), full scale of its dtype or None for floats)."""
+    if not isinstance(frame, np.ndarray):
+        raise TypeError(f"frame must be a numpy array (H, W), got {type(frame).__name__}")
+    if frame.ndim != 2:
+        hint = " (convert colour frames with cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))" if frame.ndim == 3 else ""
+        raise ValueError(f"frame must be a 2-D grayscale image (H, W), got shape {frame.shape}{hint}")
+    if frame.size == 0:
+        raise ValueError(f"frame is empty (shape {frame.shape})")
+    if frame.dtype == np.uint8:
+        full = 255.0
+    elif frame.dtype == np.uint16:
+        full = 65535.0
+    elif frame.dtype in (np.float32, np.float64):
+        full = None
+    else:
+        raise TypeError(f"frame dtype must be uint8, uint16, float32 or float64, got {frame.dtype}")
+    img = frame.astype(np.float32, copy=False)
+    if full is None and not np.isfinite(img).all():
+        bad = int((~np.isfinite(img)).sum())
+        raise ValueError(f"frame contains {bad} NaN or inf pixels")
+    return img, full
+
+
+def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
+    """Smooth illumination (H, W) float32: a polynomial fitted to a block-averaged image with
+    outlier rejection (robots and rods are the outliers). None when no fit is possible."""
+    h, w = img.shape
+    b = cfg.background_block_px
+    gh, gw = max(h // b, 1), max(w // b, 1)
+    low = cv2.resize(img, (gw, gh), interpolation=cv2.INTER_AREA).astype(np.float64).ravel()
+    # block centres in normalised coordinates [-1, 1]
+    yc = ((np.arange(gh) + 0.5) * h / gh - 0.5 - (h - 1) / 2) / max((h - 1) / 2, 1)
+    xc = ((np.arange(gw) + 0.5) * w / gw - 0.5 - (w - 1) / 2) / max((w - 1) / 2, 1)
+    deg = cfg.background_degree if gh * gw >= 3 * (cfg.background_degree + 1) ** 2 else 0
+    terms = [(i, j) for i in range(deg + 1) for j in range(deg + 1 - i)]
+    yy, xx = np.meshgrid(yc, xc, indexing="ij")
+    basis = np.stack([(xx ** i * yy ** j).ravel() for i, j in terms], -1)
+    keep = np.ones(len(low), bool)
+    coef = None
+    for _ in range(4):
+        if keep.sum() < len(terms) + 2:
+            break
+        bk = basis[keep]
+        coef = np.linalg.solve(bk.T @ bk + 1e-9 * np.eye(len(terms)), bk.T @ low[keep])
+        res = low - basis @ coef
+        mad = np.median(np.abs(res[keep])) * 1.4826 + 1e-9 * abs(np.median(low))
+        keep = np.abs(res) < 3.0 * mad
+    if coef is None:
+        return None
+    # evaluate on the block grid, then interpolate: the polynomial is smooth on that scale
+    bg_low = (basis @ coef).reshape(gh, gw).astype(np.float32)
+    bg = cv2.resize(bg_low, (w, h), interpolation=cv2.INTER_LINEAR)
+    return bg
+
+
+# ====================================================================================== detect
+def detect(frame, calibration: Calibration, config: TrackingConfig | None = None) -> Detections:
+    """Find the robots and rods in one frame.
+
+    Args:
+        frame: (H, W) uint8, uint16 or finite float grayscale image.
+        calibration: px <-> um transform of the camera.
+        config: detection settings (default :class:`TrackingConfig`).
+
+    Returns :class:`Detections`. Frames that cannot be read (black, saturated, constant) give
+    no detections and a :class:`TrackingWarning`; doubtful detections are kept with a low
+    quality and warned about. Malformed frames raise TypeError/ValueError.
+    """
+    cfg = TrackingConfig() if config is None else config
+    if not isinstance(cfg, TrackingConfig):
+        raise TypeError(f"config must be a TrackingConfig, got {type(cfg).__name__}")
+    if not isinstance(calibration, Calibration):
+        raise TypeError(f"calibration must be a Calibration, got {type(calibration).__name__}")
+    img, full = _as_frame(frame)
+    r_px = 0.5 * cfg.robot_diameter_um / calibration.um_per_px
+    if r_px < 2.0:
+        raise ValueError(f"robots are {2 * r_px:.1f} px across at {calibration.um_per_px} um/px: "
+                         "tracking needs at least 4 px per diameter")
+    h, w = img.shape
+    if min(h, w) < 4 * r_px:
+        raise ValueError(f"frame {img.shape} is smaller than two robot diameters ({4 * r_px:.0f} px)")
+    unreadable = _unreadable(img, full)
+    if unreadable:
+        return _warn_all(Detections.empty((unreadable,)))
+    bg = _background(img, cfg)
+    if bg is None or not (bg > 1e-6 * (full or float(np.abs(img).max()))).all():
+        return _warn_all(Detections.empty(("the illumination could not be estimated (dark or "
+                                           "uneven frame): no detections",)))
+    dev = cv2.divide(img, bg)
+    dev -= np.float32(1.0)
+    messages: list[str] = []
+    if full is not None:
+        sat = float(np.count_nonzero(img >= full)) / img.size
+        if sat > 0.01:
+            messages.append(f"{100 * sat:.1f}% of the pixels are saturated: lower the exposure")
+    finder = _RobotFinder(dev, r_px, cfg)
+    c_px, quality = finder.find()
+    dark = _dark_regions(dev, c_px, r_px, cfg, calibration)
+    rods_px, rod_q, bubbles, rod_msgs = dark
+    messages += rod_msgs
+    if len(c_px) and len(rods_px):
+        keep = _off_rods(c_px, rods_px, r_px, cfg, calibration)
+        c_px, quality = c_px[keep], quality[keep]
+    if len(c_px):
+        quality = _flag_near(quality, c_px[:, :2], bubbles, r_px)
+        edge = ((c_px[:, 0] < r_px) | (c_px[:, 1] < r_px) | (c_px[:, 0] > w - 1 - r_px)
+                | (c_px[:, 1] > h - 1 - r_px))
+        quality[edge] *= 0.5
+    n_low = int((quality < cfg.min_quality).sum())
+    if n_low:
+        messages.append(f"{n_low} of {len(quality)} robot detections have quality < {cfg.min_quality}")
+    robots_um = np.zeros((len(c_px), 3))
+    if len(c_px):
+        robots_um[:, :2] = calibration.px_to_um(c_px[:, :2])
+        robots_um[:, 2] = calibration.angle_px_to_um(c_px[:, 2])
+    rods_um = np.zeros((len(rods_px), 3))
+    if len(rods_px):
+        rods_um[:, :2] = calibration.px_to_um(rods_px[:, :2])
+        rods_um[:, 2] = np.mod(calibration.angle_px_to_um(rods_px[:, 2]), np.pi)
+    return _warn_all(Detections(robots_um, quality, rods_um, rod_q, c_px[:, :2].copy(), tuple(messages)))
+
+
+def _warn_all(det: Detections) -> Detections:
+    for m in det.warnings:
+        warnings.warn(m, TrackingWarning, stacklevel=3)
+    return det
+
+
+def _unreadable(img: np.ndarray, full: float | None) -> str | None:
+    lo, hi = float(img.min()), float(img.max())
+    med = float(np.median(img[::7, ::7]))
+    if full is not None and med <= 0.01 * full:
+        return f"black frame (median {med:g} of {full:g}): no detections (light off or shutter closed?)"
+    if full is None and hi <= 0:
+        return "black frame (no positive pixel): no detections"
+    if hi - lo <= 1e-6 * max(abs(hi), 1.0):
+        return f"constant frame (every pixel {lo:g}): no detections (camera not running?)"
+    if full is not None and med >= full:
+        return f"saturated frame (median at full scale {full:g}): no detections (lower the exposure)"
+    return None
+
+
+_MAX_REFINE_PX = 2.5  # largest move of a centre away from its vote peak, px
+_EDGE_WIDTH_PX = 3.0  # radial width of a blurred disc edge above threshold: a full disc's votes
+
+
+class _RobotFinder:
+    """Candidates by radial-symmetry voting of edge pixels, then vectorised patch refinement."""
+
+    def __init__(self, dev: np.ndarray, r_px: float, cfg: TrackingConfig):
+        self.dev, self.r, self.cfg = dev, r_px, cfg
+        self.gx = cv2.Sobel(dev, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        self.gy = cv2.Sobel(dev, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        self.pad = int(math.ceil(r_px + 2))
+        self.full_votes = 2 * math.pi * r_px * _EDGE_WIDTH_PX
+
+    def _noise(self) -> float:
+        d = self.dev[::16, :]
+        diff = d[:, 1:] - d[:, :-1]
+        return float(np.median(np.abs(diff))) * 1.4826 / math.sqrt(2.0)
+
+    def candidates(self) -> np.ndarray:
+        """(C, 2) x_px, y_px of vote peaks."""
+        h, w = self.dev.shape
+        mag = cv2.magnitude(self.gx, self.gy)
+        thr = max(self.cfg.min_edge, self.cfg.edge_snr * 0.433 * self._noise())
+        idx = np.flatnonzero(mag > thr)
+        if len(idx) == 0:
+            self.peak_votes = np.zeros(0)
+            return np.zeros((0, 2))
+        ys, xs = np.divmod(idx, w)
+        m = mag.ravel()[idx]
+        ux, uy = self.gx.ravel()[idx] / m, self.gy.ravel()[idx] / m
+        votes = []
+        hh, ww = (h + 1) // 2, (w + 1) // 2  # votes binned on a 2-px grid: candidates need ~1 px
+        for sign in (1.0, -1.0):  # the edge may be brighter or darker inside: vote both ways
+            vx = ((xs + sign * self.r * ux + 0.5) * 0.5).astype(np.int64)
+            vy = ((ys + sign * self.r * uy + 0.5) * 0.5).astype(np.int64)
+            ok = (vx >= 0) & (vx < ww) & (vy >= 0) & (vy < hh)
+            votes.append(vy[ok] * ww + vx[ok])
+        acc = np.bincount(np.concatenate(votes), minlength=hh * ww).astype(np.float32).reshape(hh, ww)
+        acc = cv2.boxFilter(acc, -1, (3, 3), normalize=False)
+        k = max(3, int(2 * round(0.3 * self.r) + 1))
+        peak = cv2.dilate(acc, np.ones((k, k), np.uint8))  # a square window: fast in OpenCV
+        need = self.cfg.min_votes * self.full_votes
+        ys, xs = np.nonzero((acc >= peak) & (acc >= need))
+        # sub-cell position: vote centroid over the 3 x 3 cells around the peak
+        cx, cy, sw = np.zeros(len(xs)), np.zeros(len(xs)), np.zeros(len(xs))
+        raw = cv2.boxFilter(acc, -1, (1, 1), normalize=False)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                v = raw[np.clip(ys + dy, 0, hh - 1), np.clip(xs + dx, 0, ww - 1)]
+                cx += v * dx
+                cy += v * dy
+                sw += v
+        self.peak_votes = acc[ys, xs]
+        cand = np.stack([2.0 * (xs + cx / sw) + 0.5, 2.0 * (ys + cy / sw) + 0.5], -1)
+        return cand
+
+    def _patch(self, arr: np.ndarray, cint: np.ndarray) -> np.ndarray:
+        h, w = arr.shape
+        off = np.arange(-self.pad, self.pad + 1)
+        rows = np.clip(cint[:, 1, None, None] + off[None, :, None], 0, h - 1)
+        cols = np.clip(cint[:, 0, None, None] + off[None, None, :], 0, w - 1)
+        return arr[rows, cols]
+
+    def find(self) -> tuple[np.ndarray, np.ndarray]:
+        """-> (K, 3) x_px, y_px, heading angle in the image (rad); (K,) quality."""
+        cand = self.candidates()
+        if len(cand) == 0:
+            return np.zeros((0, 3)), np.zeros(0)
+        cfg, r = self.cfg, self.r
+        votes = self.peak_votes / self.full_votes
+        c = cand.astype(np.float64)
+        off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
+        for _ in range(2):  # re-centre the patches once the centre has moved by a pixel
+            cint = np.rint(c).astype(np.int64)
+            gx, gy, dv = (self._patch(a, cint) for a in (self.gx, self.gy, self.dev))
+            px = off[None, None, :] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]  # pixel - centre
+            py = off[None, :, None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
+            cap_x, cap_y, _ = _cap_moment(dv, px, py, r)
+            for _ in range(cfg.refine_iterations):
+                shift = _radial_centre(gx, gy, px, py, r, cap_x, cap_y)
+                # stay within reach of the vote peak: in crowds the lines can lead astray
+                total = c + shift - cand
+                norm = np.hypot(total[:, 0], total[:, 1])
+                total *= np.minimum(1.0, _MAX_REFINE_PX / np.maximum(norm, 1e-12))[:, None]
+                shift = cand + total - c
+                c += shift
+                px -= shift[:, 0, None, None].astype(np.float32)
+                py -= shift[:, 1, None, None].astype(np.float32)
+        h, w = self.dev.shape
+        inside = (c[:, 0] >= -0.5) & (c[:, 0] <= w - 0.5) & (c[:, 1] >= -0.5) & (c[:, 1] <= h - 0.5)
+        moved = np.hypot(*(c - cand).T) < r  # a candidate that ran off belongs to no robot
+        mx, my, disc = _cap_moment(dv, px, py, r)
+        dark = -dv
+        # first moment of a half-disc split: (contrast / 2) * 4 (r - 1) / (3 pi)
+        contrast = np.hypot(mx, my) / (2.0 * (r - 1.0) / (3.0 * math.pi))
+        cap_angle = np.arctan2(my, mx)
+        ux, uy = np.cos(cap_angle)[:, None, None], np.sin(cap_angle)[:, None, None]
+        # the uncapped half's brightness, inside the refraction ring and off the terminator
+        core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
+        body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
+        self.contrast, self.body = contrast, body  # kept for diagnostics
+        ok = inside & moved & (contrast >= cfg.min_cap_contrast) & (body >= cfg.min_body_contrast)
+        heading = cap_angle + math.pi if cfg.cap_trails else cap_angle
+        heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
+        quality = (np.clip(votes / (2.0 * cfg.min_votes), 0, 1)
+                   * np.clip(contrast / (2.0 * max(cfg.min_cap_contrast, 1e-9)), 0, 1))
+        out = np.stack([c[:, 0], c[:, 1], heading], -1)[ok]
+        quality = quality[ok]
+        keep = _suppress_duplicates(out[:, :2], quality, 0.8 * r)
+        return out[keep], quality[keep]
+
+
+def _cap_moment(dv, px, py, r):
+    """First moment (K,), (K,) of the darkness -dv over the inner disc (radius r - 1, clear of
+    neighbours' edges) about the centre, and that disc's weights (K, P, P)."""
+    disc = np.clip(r - 1.0 - np.sqrt(px * px + py * py), 0.0, 1.0)
+    area = disc.sum(axis=(1, 2))
+    wd = disc * dv
+    return -(wd * px).sum(axis=(1, 2)) / area, -(wd * py).sum(axis=(1, 2)) / area, disc
+
+
+def _radial_centre(gx, gy, px, py, r, cap_x, cap_y) -> np.ndarray:
+    """One step of the radial-symmetry centre (Parthasarathy 2012): the point nearest, in the
+    gradient-weighted least-squares sense, to the gradient lines of the disc's rim.
+    gx, gy, px, py: (K, P, P); cap_x, cap_y: (K,) direction of the cap. Returns the (K, 2) shift.
+
+    Only the rim (r - 2.5 <= d <= r + 1.5) is used, and not where the cap's terminator meets
+    it: there the terminator's gradient (along the cap axis) bends the lines off the centre.
+    Leaving out a band symmetric about the terminator keeps the estimate unbiased."""
+    d = np.sqrt(px * px + py * py)
+    win = np.clip(r + 1.5 - d, 0.0, 1.0) * np.clip(d - (r - 2.5), 0.0, 1.0)
+    norm = np.hypot(cap_x, cap_y) + 1e-12
+    along = np.abs(px * (cap_x / norm)[:, None, None] + py * (cap_y / norm)[:, None, None])
+    win = win * np.clip(along - 2.0, 0.0, 1.0)
+    # lines that do not point at the current centre (neighbours' edges) count less
+    g2 = gx * gx + gy * gy
+    cos2 = (px * gx + py * gy) ** 2 / np.maximum(g2 * d * d, 1e-18)
+    win = win * cos2 * cos2
+    a11 = (win * gy * gy).sum(axis=(1, 2))
+    a12 = -(win * gx * gy).sum(axis=(1, 2))
+    a22 = (win * gx * gx).sum(axis=(1, 2))
+    cross = px * gy - py * gx  # the line through p along g misses the centre by cross / |g|
+    b1 = (win * cross * gy).sum(axis=(1, 2))
+    b2 = -(win * cross * gx).sum(axis=(1, 2))
+    det = a11 * a22 - a12 * a12
+    det = np.where(np.abs(det) > 1e-18, det, np.inf)
+    sx = (a22 * b1 - a12 * b2) / det
+    sy = (a11 * b2 - a12 * b1) / det
+    shift = np.stack([sx, sy], -1)
+    step = np.hypot(sx, sy)
+    limit = 0.5 * r
+    return shift * np.minimum(1.0, limit / np.maximum(step, 1e-12))[:, None]
+
+
+def _suppress_duplicates(xy: np.ndarray, quality: np.ndarray, min_dist: float) -> np.ndarray:
+    """Indices to keep: the best of any group of centres closer than min_dist."""
+    if len(xy) < 2:
+        return np.arange(len(xy))
+    order = np.argsort(-quality, kind="stable")
+    d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1)
+    close = d2 < min_dist * min_dist
+    keep = np.zeros(len(xy), bool)
+    gone = np.zeros(len(xy), bool)
+    for i in order:  # over detections, not pixels
+        if not gone[i]:
+            keep[i] = True
+            gone |= close[i]
+    return np.sort(np.flatnonzero(keep))
+
+
+def _off_rods(c_px, rods_px, r_px, cfg: TrackingConfig, cal: Calibration) -> np.ndarray:
+    """(K,) bool: the robot's centre is not inside a rod's body (a sphere touching a rod sits at
+    half the rod's width plus its radius from the axis; a centre much closer is the rod's edge)."""
+    keep = np.ones(len(c_px), bool)
+    half_l = 0.5 * cfg.rod_length_um / cal.um_per_px
+    reach = 0.5 * cfg.rod_width_um / cal.um_per_px + 0.5 * r_px
+    for x, y, phi in rods_px:
+        dx, dy = c_px[:, 0] - x, c_px[:, 1] - y
+        u = dx * math.cos(phi) + dy * math.sin(phi)
+        v = -dx * math.sin(phi) + dy * math.cos(phi)
+        # the ellipsoid narrows towards its tips
+        half_w = reach * np.sqrt(np.clip(1.0 - (u / half_l) ** 2, 0.0, 1.0))
+        keep &= ~((np.abs(u) < half_l) & (np.abs(v) < np.maximum(half_w, 0.5 * r_px)))
+    return keep
+
+
+def _flag_near(quality: np.ndarray, xy_px: np.ndarray, boxes: list, r_px: float) -> np.ndarray:
+    q = quality.copy()
+    for x0, y0, x1, y1 in boxes:
+        near = ((xy_px[:, 0] > x0 - 2 * r_px) & (xy_px[:, 0] < x1 + 2 * r_px)
+                & (xy_px[:, 1] > y0 - 2 * r_px) & (xy_px[:, 1] < y1 + 2 * r_px))
+        q[near] = np.minimum(q[near], 0.1)
+    return q
+
+
+# ====================================================================================== rods
+def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
+    """Rods and large dark blobs -> (rods (R, 3) x_px, y_px, phi_px; quality (R,);
+    bubble boxes [(x0, y0, x1, y1) px]; messages)."""
+    h, w = dev.shape
+    half = cv2.resize(dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    mask = (half < -cfg.rod_threshold).astype(np.uint8)
+    k = max(3, int(round(0.3 * cfg.rod_width_um / cal.um_per_px)) | 1)  # half-res px, < the rod's width
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    robot_mask = np.zeros((h, w), np.uint8)
+    for x, y in robots_px[:, :2]:  # over robots: erase their discs (caps are dark too)
+        cv2.circle(mask, (int(round(x / 2 - 0.25)), int(round(y / 2 - 0.25))),
+                   int(math.ceil((r_px + 1.5) / 2)), 0, -1)
+        cv2.circle(robot_mask, (int(round(x)), int(round(y))), int(math.ceil(r_px + 2.0)), 1, -1)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    s = cal.um_per_px
+    length_px, width_px = cfg.rod_length_um / s, cfg.rod_width_um / s
+    robot_area_half = math.pi * r_px * r_px / 4
+    rods, quality, bubbles, msgs = [], [], [], []
+    for k in range(1, n):  # over dark components, few per frame
+        x0, y0, bw, bh, area = (int(v) for v in stats[k])
+        if area < 0.5 * robot_area_half:
+            continue
+        sub = (labels[y0:y0 + bh, x0:x0 + bw] == k).astype(np.uint8)
+        m = cv2.moments(sub, binaryImage=True)
+        mu20, mu02, mu11 = m["mu20"] / m["m00"], m["mu02"] / m["m00"], m["mu11"] / m["m00"]
+        spread = math.sqrt(max((mu20 - mu02) ** 2 + 4 * mu11 * mu11, 0.0))
+        l1, l2 = 0.5 * (mu20 + mu02 + spread), 0.5 * (mu20 + mu02 - spread)
+        length, width = 2 * math.sqrt(3 * max(l1, 0)) * 2, 2 * math.sqrt(3 * max(l2, 0)) * 2  # full-res px
+        touches = x0 == 0 or y0 == 0 or x0 + bw >= w // 2 or y0 + bh >= h // 2
+        rodlike = (0.3 * width_px <= width <= 2.5 * width_px and length >= 4 * width
+                   and length <= 1.4 * length_px and (length >= 0.55 * length_px or touches))
+        box = (2 * x0, 2 * y0, 2 * (x0 + bw), 2 * (y0 + bh))
+        if rodlike:
+            cx = 2 * (x0 + m["m10"] / m["m00"]) + 0.5
+            cy = 2 * (y0 + m["m01"] / m["m00"]) + 0.5
+            phi = 0.5 * math.atan2(2 * mu11, mu20 - mu02)
+            rod, q = _refine_rod(dev, robot_mask, np.array([cx, cy, phi]), length_px, width_px)
+            if touches:
+                q = min(q, 0.2)
+                xy = cal.px_to_um(rod[:2])
+                msgs.append(f"a rod touches the frame edge near ({xy[0]:.0f}, {xy[1]:.0f}) um: its centre "
+                            "is unreliable (quality 0.2)")
+            rods.append(rod)
+            quality.append(q)
+        elif area > cfg.bubble_area_robots * robot_area_half:
+            bubbles.append(box)
+            xy = cal.px_to_um(np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2]))
+            msgs.append(f"a large dark region ({area * 4 * s * s:.0f} um^2, a bubble or debris?) near "
+                        f"({xy[0]:.0f}, {xy[1]:.0f}) um: robots on it are flagged low quality")
+    rods_arr = np.array(rods).reshape(-1, 3)
+    return rods_arr, np.array(quality, dtype=np.float64), bubbles, msgs
+
+
+def _refine_rod(dev, robot_mask, rod, length_px, width_px):
+    """Sub-pixel rod centre and axis from the darkness profile sampled in the rod's frame,
+    leaving out what robots hide (and its mirror image, so that hiding does not bias)."""
+    x, y, phi = (float(v) for v in rod)
+    half_l = 0.5 * length_px + 0.5 * width_px + 4.0
+    half_w = 0.25 * width_px + 0.5  # the core: robots touching the rod do not reach it
+    u = np.arange(-math.ceil(half_l), math.ceil(half_l) + 1, dtype=np.float32)
+    v = np.arange(-math.ceil(half_w), math.ceil(half_w) + 1, dtype=np.float32)
+    valid_frac = 0.0
+    for _ in range(6):  # the core window shrinks each correction: iterate to the fixed point
+        cp, sp = math.cos(phi), math.sin(phi)
+        mx = (x + u[None, :] * cp - v[:, None] * sp).astype(np.float32)
+        my = (y + u[None, :] * sp + v[:, None] * cp).astype(np.float32)
+        dark = -cv2.remap(dev, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        hidden = cv2.remap(robot_mask, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                           borderValue=1) > 0
+        hidden |= hidden[::-1, :]  # mirror across the axis
+        col_ok = ~hidden.any(axis=0)
+        dark = np.maximum(dark, 0.0)
+        weight = dark.sum(axis=0)
+        central = np.abs(u) <= 0.4 * length_px
+        use = col_ok & central & (weight > 0)
+        if use.sum() >= 5:
+            s_c = (dark * v[:, None]).sum(axis=0)[use] / weight[use]
+            uu, ww = u[use].astype(np.float64), weight[use].astype(np.float64)
+            a_mat = np.stack([np.ones_like(uu), uu], -1) * ww[:, None]
+            sol, *_ = np.linalg.lstsq(a_mat, s_c * ww, rcond=None)
+            off, slope = float(sol[0]), float(sol[1])
+            x -= off * sp
+            y += off * cp
+            phi += math.atan(slope)
+        # along the axis: darkness-weighted centroid over column pairs seen on both sides
+        sym = col_ok & col_ok[::-1]
+        prof = np.where(sym, weight, 0.0)
+        if prof.sum() > 0:
+            shift = float((prof * u).sum() / prof.sum())
+            x += shift * math.cos(phi)
+            y += shift * math.sin(phi)
+        valid_frac = float(sym.mean())
+    quality = float(np.clip(valid_frac / 0.5, 0.0, 1.0))
+    return np.array([x, y, math.fmod(phi, math.pi)]), quality
+
+
+# ====================================================================================== tracker
+@dataclass(frozen=True)
+class TrackEvent:
+    """A change in the slot table: ``kind`` is 'new' (a robot took a slot), 'lost' (a slot's
+    robot was not seen this frame), 'found' (a lost robot seen again), 'freed' (a lost slot
+    given up), 'overflow' (more robots than slots: a detection was dropped) or 'ambiguous'
+    (two robots could have swapped: the link is flagged)."""
+
+    kind: str
+    slot: int
+    t_s: float
+    xy_um: tuple[float, float]
+
+
+@dataclass
+class TrackState:
+    """The slot table after one frame.
+
+    Attributes:
+        t_s: the frame's time stamp, s.
+        robots_um: (n_max, 3) x_um, y_um, theta_rad per slot (last known for lost slots, NaN
+            for free slots).
+        present: (n_max,) bool, the slot's robot was detected in this frame.
+        assigned: (n_max,) bool, the slot holds a robot (present or lost for a few frames).
+        missed: (n_max,) int, frames since the slot's robot was last seen.
+        quality: (n_max,) detection quality of this frame (0 where not present).
+        rods_um: (n_rods, 3) X_um, Y_um, phi_rad with phi unwrapped over time (no pi jumps).
+        rod_present: (n_rods,) bool.
+        events: what changed in this frame.
+        detections: the frame's raw detections.
+    """
+
+    t_s: float
+    robots_um: np.ndarray
+    present: np.ndarray
+    assigned: np.ndarray
+    missed: np.ndarray
+    quality: np.ndarray
+    rods_um: np.ndarray
+    rod_present: np.ndarray
+    events: tuple[TrackEvent, ...] = ()
+    detections: Detections | None = field(default=None, repr=False)
+
+
+class Tracker:
+    """Identities across frames: a slot table of ``n_max`` robots and ``n_rods`` rods.
+
+    Args:
+        calibration: the camera's px <-> um transform.
+        n_max: number of robot slots.
+        max_step_um: largest displacement between two frames that is still the same robot (and
+            rod centre); a lost robot may be found within ``max_step_um * (missed + 1)``.
+        config: detection settings.
+        keep_frames: frames a vanished robot keeps its slot before the slot is freed.
+        n_rods: number of rod slots.
+        swap_margin_um: two links whose swap would cost less extra distance than this are
+            reported as 'ambiguous' (default: one robot radius).
+    """
+
+    def __init__(self, calibration: Calibration, *, n_max: int, max_step_um: float,
+                 config: TrackingConfig | None = None, keep_frames: int = 5, n_rods: int = 1,
+                 swap_margin_um: float | None = None):
+        if not isinstance(calibration, Calibration):
+            raise TypeError(f"calibration must be a Calibration, got {type(calibration).__name__}")
+        for name, v, lo in (("n_max", n_max, 1), ("keep_frames", keep_frames, 0), ("n_rods", n_rods, 0)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ValueError(f"Tracker {name} must be an int >= {lo}, got {v!r}")
+        if isinstance(max_step_um, bool) or not isinstance(max_step_um, (int, float)) or not (
+                math.isfinite(max_step_um) and max_step_um > 0):
+            raise ValueError(f"Tracker max_step_um must be a positive number, got {max_step_um!r}")
+        self.calibration = calibration
+        self.config = TrackingConfig() if config is None else config
+        if not isinstance(self.config, TrackingConfig):
+            raise TypeError(f"config must be a TrackingConfig, got {type(self.config).__name__}")
+        self.n_max, self.n_rods, self.keep_frames = int(n_max), int(n_rods), int(keep_frames)
+        self.max_step_um = float(max_step_um)
+        self.swap_margin_um = (0.5 * self.config.robot_diameter_um if swap_margin_um is None
+                               else float(swap_margin_um))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every identity (all slots free)."""
+        self._pos = np.full((self.n_max, 3), np.nan)
+        self._assigned = np.zeros(self.n_max, bool)
+        self._missed = np.zeros(self.n_max, np.int64)
+        self._rods = np.full((self.n_rods, 3), np.nan)
+        self._rod_seen = np.zeros(self.n_rods, bool)
+        self._t_s: float | None = None
+
+    def update(self, frame, t_s: float) -> TrackState:
+        """Detect in ``frame`` ((H, W) grayscale) taken at ``t_s`` (s, increasing) and link."""
+        self._check_time(t_s)
+        return self.update_detections(detect(frame, self.calibration, self.config), t_s)
+
+    def _check_time(self, t_s) -> None:
+        if isinstance(t_s, bool) or not isinstance(t_s, (int, float, np.integer, np.floating)) or not math.isfinite(t_s):
+            raise ValueError(f"t_s must be a finite number of seconds, got {t_s!r}")
+        if self._t_s is not None and t_s <= self._t_s:
+            raise ValueError(f"frame times must increase: got t_s={t_s} after {self._t_s}")
+
+    def update_detections(self, det: Detections, t_s: float) -> TrackState:
+        """Link already computed detections (same as :meth:`update` without the detection)."""
+        self._check_time(t_s)
+        self._t_s = float(t_s)
+        events: list[TrackEvent] = []
+        present = np.zeros(self.n_max, bool)
+        quality = np.zeros(self.n_max)
+        xy = det.robots_um[:, :2]
+        slots = np.flatnonzero(self._assigned)
+        used = np.zeros(len(xy), bool)
+        if len(slots) and len(xy):
+            d = np.sqrt(((self._pos[slots, None, :2] - xy[None, :, :]) ** 2).sum(-1))
+            reach = self.max_step_um * (self._missed[slots] + 1.0)
+            big = 1e6
+            cost = np.where(d <= reach[:, None], d, big)
+            rows, cols = linear_sum_assignment(cost)
+            ok = cost[rows, cols] < big
+            rows, cols = rows[ok], cols[ok]
+            self._flag_ambiguous(d, reach, rows, cols, slots, events, t_s, quality, det)
+            for r, c in zip(slots[rows], cols):
+                if self._missed[r] > 0:
+                    events.append(TrackEvent("found", int(r), float(t_s), tuple(map(float, xy[c]))))
+            s = slots[rows]
+            self._pos[s] = det.robots_um[cols]
+            self._missed[s] = 0
+            present[s] = True
+            quality[s] = np.minimum(det.robot_quality[cols], np.where(quality[s] > 0, quality[s], 1.0))
+            used[cols] = True
+        for r in slots[~present[slots]]:
+            self._missed[r] += 1
+            if self._missed[r] == 1:
+                events.append(TrackEvent("lost", int(r), float(t_s), tuple(map(float, self._pos[r, :2]))))
+            if self._missed[r] > self.keep_frames:
+                events.append(TrackEvent("freed", int(r), float(t_s), tuple(map(float, self._pos[r, :2]))))
+                self._assigned[r] = False
+                self._pos[r] = np.nan
+                self._missed[r] = 0
+        new = np.flatnonzero(~used)
+        free = np.flatnonzero(~self._assigned)
+        for c, r in zip(new, free):
+            self._pos[r] = det.robots_um[c]
+            self._assigned[r] = True
+            present[r] = True
+            quality[r] = det.robot_quality[c]
+            events.append(TrackEvent("new", int(r), float(t_s), tuple(map(float, xy[c]))))
+        if len(new) > len(free):
+            for c in new[len(free):]:
+                events.append(TrackEvent("overflow", -1, float(t_s), tuple(map(float, xy[c]))))
+            warnings.warn(f"{len(new) - len(free)} robot(s) seen with every one of the {self.n_max} slots "
+                          "taken: they are not tracked (raise n_max?)", TrackingWarning, stacklevel=2)
+        rods, rod_present = self._link_rods(det, events, t_s)
+        return TrackState(float(t_s), self._pos.copy(), present, self._assigned.copy(), self._missed.copy(),
+                          quality, rods, rod_present, tuple(events), det)
+
+    def _flag_ambiguous(self, d, reach, rows, cols, slots, events, t_s, quality, det) -> None:
+        """Flag links whose pairwise swap is nearly as cheap: never swap silently."""
+        if len(rows) < 2:
+            return
+        sub = d[rows][:, cols]  # (m, m): track i to detection of link j
+        within = sub <= reach[rows][:, None]
+        diag = np.diag(sub)
+        extra = sub + sub.T - diag[:, None] - diag[None, :]
+        close = within & within.T & (extra < self.swap_margin_um)
+        np.fill_diagonal(close, False)
+        bad = np.flatnonzero(close.any(axis=1))
+        if len(bad):
+            for i in bad:
+                s = int(slots[rows[i]])
+                events.append(TrackEvent("ambiguous", s, float(t_s), tuple(map(float, det.robots_um[cols[i], :2]))))
+                quality[s] = min(quality[s], 0.25) if quality[s] > 0 else 0.25
+            warnings.warn(f"{len(bad)} robot link(s) are ambiguous (two robots within reach of each other's "
+                          "detections): their slots are flagged low quality", TrackingWarning, stacklevel=3)
+
+    def _link_rods(self, det: Detections, events, t_s) -> tuple[np.ndarray, np.ndarray]:
+        present = np.zeros(self.n_rods, bool)
+        if self.n_rods == 0:
+            return self._rods.copy(), present
+        found = det.rods_um
+        if len(found):
+            seen = np.flatnonzero(self._rod_seen)
+            free = np.flatnonzero(~self._rod_seen)
+            used = np.zeros(len(found), bool)
+            if len(seen):
+                d = np.sqrt(((self._rods[seen, None, :2] - found[None, :, :2]) ** 2).sum(-1))
+                cost = np.where(d <= 3 * self.max_step_um, d, 1e6)
+                rr, cc = linear_sum_assignment(cost)
+                for r, c in zip(rr, cc):
+                    if cost[r, c] >= 1e6:
+                        continue
+                    slot = seen[r]
+                    prev = self._rods[slot, 2]
+                    step = (found[c, 2] - prev + 0.5 * np.pi) % np.pi - 0.5 * np.pi  # (-pi/2, pi/2]
+                    self._rods[slot] = [found[c, 0], found[c, 1], prev + step]
+                    present[slot] = True
+                    used[c] = True
+            for c, slot in zip(np.flatnonzero(~used), free):
+                self._rods[slot] = found[c]
+                self._rod_seen[slot] = True
+                present[slot] = True
+        return self._rods.copy(), present

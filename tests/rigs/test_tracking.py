@@ -1,0 +1,223 @@
+"""Detection accuracy on synthetic frames of known truth, identities, and every bad input."""
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from swarm_rl.rigs.calibration import Calibration
+from swarm_rl.rigs.camera import CameraConfig, MicroscopeCamera
+from swarm_rl.rigs.tracking import (Detections, Tracker, TrackingConfig, TrackingWarning, detect)
+
+CAL = Calibration(0.5, rotation_rad=0.0, offset_um=(-64.0, 64.0))  # 256 px = 128 um field
+SHAPE = (256, 256)
+
+
+def _scene(rng):
+    """12 robots on a jittered grid, two of them touching, and a rod along the bottom."""
+    g = np.stack(np.meshgrid([-45.0, -20.0, 5.0, 30.0], [50.0, 25.0, 0.0]), -1).reshape(-1, 2)
+    xy = g + rng.uniform(-2, 2, g.shape)
+    xy[1] = xy[0] + [6.2, 0.0]  # touching pair
+    robots = np.c_[xy, rng.uniform(-np.pi, np.pi, len(xy))]
+    rods = np.array([[0.0, -35.0, 0.15]])
+    return robots, rods
+
+
+def _match(truth, found):
+    d = np.hypot(truth[:, None, 0] - found[None, :, 0], truth[:, None, 1] - found[None, :, 1])
+    r, c = linear_sum_assignment(d)
+    ok = d[r, c] < 3.0
+    return r[ok], c[ok], d[r, c][ok]
+
+
+def test_accuracy_on_known_frames():
+    rng = np.random.default_rng(0)
+    cam = MicroscopeCamera(CAL, SHAPE, seed=1)
+    pos, ori = [], []
+    for _ in range(3):
+        robots, rods = _scene(rng)
+        det = detect(cam.render(robots, rods), CAL)
+        r, c, d = _match(robots, det.robots_um)
+        assert len(r) == len(robots) and len(det.robots_um) == len(robots)  # recall 1, no false ones
+        pos += list(d)
+        e = det.robots_um[c, 2] - robots[r, 2]
+        ori += list(np.degrees(np.abs(np.angle(np.exp(1j * e)))))
+        assert len(det.rods_um) == 1
+        assert np.hypot(*(det.rods_um[0, :2] - rods[0, :2])) < 0.3  # the issue's rod-centre bound
+        dphi = (det.rods_um[0, 2] - rods[0, 2] + np.pi / 2) % np.pi - np.pi / 2
+        assert abs(np.degrees(dphi)) < 0.5  # the issue's rod-angle bound
+        assert (det.robot_quality > 0.5).all()
+    # the issue's bounds (median 0.1 um, 5 deg); the max bound 0.3 um is its 95th percentile
+    assert np.median(pos) < 0.1 and np.max(pos) < 0.3
+    assert np.median(ori) < 5.0 and np.max(ori) < 15.0
+
+
+def test_cap_trails_flips_the_heading():
+    robots = np.array([[0.0, 0.0, 0.7], [20.0, 10.0, -2.0]])
+    for trails in (True, False):
+        cam = MicroscopeCamera(CAL, SHAPE, CameraConfig(cap_trails=trails), seed=2)
+        frame = cam.render(robots)
+        right = detect(frame, CAL, TrackingConfig(cap_trails=trails)).robots_um
+        wrong = detect(frame, CAL, TrackingConfig(cap_trails=not trails)).robots_um
+        r, c, _ = _match(robots, right)
+        assert np.allclose(np.angle(np.exp(1j * (right[c, 2] - robots[r, 2]))), 0, atol=0.1)
+        assert np.allclose(np.abs(np.angle(np.exp(1j * (wrong[c, 2] - robots[r, 2])))), np.pi, atol=0.1)
+
+
+def test_rotated_calibration_reports_um_frame():
+    cal = Calibration(0.5, rotation_rad=2.0, offset_um=(30.0, -20.0))
+    robots = np.array([[30.0 + 10.0, -20.0 - 15.0, 1.0]])
+    cam = MicroscopeCamera(cal, SHAPE, seed=0)
+    centre = cal.px_to_um([128.0, 128.0])
+    robots[:, :2] = centre + [10.0, -15.0]
+    det = detect(cam.render(robots), cal)
+    assert det.robots_um.shape == (1, 3)
+    assert np.allclose(det.robots_um[0, :2], robots[0, :2], atol=0.3)  # position target's p95
+    assert abs(np.angle(np.exp(1j * (det.robots_um[0, 2] - 1.0)))) < np.radians(15)
+
+
+# ------------------------------------------------------------------------------ bad frames
+def test_malformed_frames_raise():
+    with pytest.raises(ValueError, match="empty"):
+        detect(np.zeros((0, 0), np.uint8), CAL)
+    with pytest.raises(ValueError, match="2-D grayscale"):
+        detect(np.zeros((64, 64, 3), np.uint8), CAL)
+    with pytest.raises(TypeError, match="dtype"):
+        detect(np.zeros((64, 64), np.int64), CAL)
+    with pytest.raises(TypeError, match="numpy array"):
+        detect([[0, 1], [2, 3]], CAL)
+    f = np.full((64, 64), 0.5, np.float32)
+    f[3, 4] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        detect(f, CAL)
+    with pytest.raises(ValueError, match="smaller"):
+        detect(np.full((10, 10), 100, np.uint8), CAL)
+
+
+@pytest.mark.parametrize("value,what", [(0, "black"), (255, "constant"), (128, "constant")])
+def test_unreadable_frames_warn_and_find_nothing(value, what):
+    with pytest.warns(TrackingWarning, match=what):
+        det = detect(np.full(SHAPE, value, np.uint8), CAL)
+    assert det.robots_um.shape == (0, 3) and det.rods_um.shape == (0, 3)
+
+
+def test_saturated_and_dark_frames_warn():
+    frame = np.full(SHAPE, 255, np.uint8)
+    frame[::2] = 254  # not constant, but saturated
+    with pytest.warns(TrackingWarning, match="saturated"):
+        assert len(detect(frame, CAL).robots_um) == 0
+    rng = np.random.default_rng(0)
+    dark = rng.integers(0, 2, SHAPE).astype(np.uint8)
+    with pytest.warns(TrackingWarning, match="black"):
+        assert len(detect(dark, CAL).robots_um) == 0
+
+
+def test_float_frames_work():
+    cam = MicroscopeCamera(CAL, SHAPE, seed=0)
+    robots = np.array([[0.0, 0.0, 0.3]])
+    frame = cam.render(robots).astype(np.float32) / 255.0
+    det = detect(frame, CAL)
+    assert np.allclose(det.robots_um[:, :2], robots[:, :2], atol=0.3)  # position target's p95
+
+
+def test_bubble_flags_robots_near_it():
+    cam = MicroscopeCamera(CAL, SHAPE, seed=0)
+    robots = np.array([[-20.0, 0.0, 0.0], [40.0, 40.0, 1.0]])
+    frame = cam.render(robots).astype(np.float32)
+    yy, xx = np.mgrid[:256, :256]
+    bubble = np.hypot(xx - 95, yy - 128) < 30  # 15 um bubble touching the first robot
+    frame[bubble] *= 0.3
+    with pytest.warns(TrackingWarning, match="bubble"):
+        det = detect(np.clip(frame, 0, 255).astype(np.uint8), CAL)
+    r, c, _ = _match(robots, det.robots_um)
+    far = c[r == 1]
+    assert len(far) == 1 and det.robot_quality[far[0]] > 0.5
+    near = c[r == 0]
+    assert len(near) == 0 or det.robot_quality[near[0]] < 0.5
+
+
+def test_rod_leaving_the_field_is_flagged():
+    cam = MicroscopeCamera(CAL, SHAPE, seed=0)
+    rods = np.array([[-64.0 + 20.0, 0.0, 0.0]])  # centre 20 um inside the left edge: half outside
+    with pytest.warns(TrackingWarning, match="frame edge"):
+        det = detect(cam.render(np.zeros((0, 3)), rods), CAL)
+    assert len(det.rods_um) == 1 and det.rod_quality[0] < 0.5
+
+
+# ------------------------------------------------------------------------------ tracker
+def _moving(k):
+    """Six robots drifting right by 1 um per frame, one rod turning 0.1 rad per frame."""
+    base = np.array([[-40.0, 30.0], [-15.0, 30.0], [10.0, 30.0], [-40.0, 0.0], [-15.0, 0.0], [10.0, 0.0]])
+    xy = base + [1.0 * k, 0.0]
+    theta = np.linspace(-2.5, 2.5, 6) + 0.05 * k
+    return np.c_[xy, theta], np.array([[0.0, -35.0, 2.9 + 0.1 * k]])
+
+
+def test_identities_through_lost_and_found():
+    cam = MicroscopeCamera(CAL, SHAPE, seed=5)
+    tracker = Tracker(CAL, n_max=8, max_step_um=3.0, keep_frames=3)
+    slot_of = None
+    kinds = []
+    for k in range(8):
+        robots, rods = _moving(k)
+        shown = np.ones(6, bool)
+        if k in (3, 4):
+            shown[2] = False  # robot 2 vanishes for two frames (out of focus)
+        state = tracker.update(cam.render(robots[shown], rods), t_s=0.3 * k)
+        kinds += [(e.kind, e.slot) for e in state.events]
+        if slot_of is None:
+            d = np.hypot(*(state.robots_um[:, None, :2] - robots[None, :, :2]).transpose(2, 0, 1))
+            slot_of = np.nanargmin(np.where(np.isnan(d), np.inf, d), axis=0)
+            assert len(set(slot_of)) == 6
+        seen = np.flatnonzero(shown)
+        assert state.present[slot_of[seen]].all()
+        assert np.allclose(state.robots_um[slot_of[seen], :2], robots[seen, :2], atol=0.3)
+        if not shown[2]:
+            assert not state.present[slot_of[2]] and state.assigned[slot_of[2]]
+        # the rod angle is unwrapped: no pi jump when phi passes pi
+        assert abs(state.rods_um[0, 2] - rods[0, 2]) < np.radians(0.5)
+    assert ("lost", int(slot_of[2])) in kinds and ("found", int(slot_of[2])) in kinds
+    assert not any(kind in ("freed", "ambiguous", "overflow") for kind, _ in kinds)
+
+
+def _det(xy):
+    xy = np.asarray(xy, float)
+    return Detections(np.c_[xy, np.zeros(len(xy))], np.ones(len(xy)), np.zeros((0, 3)), np.zeros(0),
+                      xy.copy())
+
+
+def test_slot_freed_after_keep_frames_and_overflow():
+    tracker = Tracker(CAL, n_max=2, max_step_um=2.0, keep_frames=1)
+    tracker.update_detections(_det([[0, 0], [10, 0]]), 0.0)
+    s = tracker.update_detections(_det([[0, 0]]), 1.0)
+    assert [e.kind for e in s.events] == ["lost"]
+    s = tracker.update_detections(_det([[0, 0]]), 2.0)
+    assert [e.kind for e in s.events] == ["freed"] and s.assigned.sum() == 1
+    with pytest.warns(TrackingWarning, match="slots"):
+        s = tracker.update_detections(_det([[0, 0], [20, 0], [30, 0]]), 3.0)
+    assert sorted(e.kind for e in s.events) == ["new", "overflow"]
+    assert np.allclose(s.robots_um[0, :2], [0, 0])  # the kept robot keeps its slot
+
+
+def test_ambiguous_links_are_flagged_not_swapped_silently():
+    tracker = Tracker(CAL, n_max=2, max_step_um=4.0)
+    tracker.update_detections(_det([[0, 0], [3.0, 0]]), 0.0)
+    with pytest.warns(TrackingWarning, match="ambiguous"):
+        s = tracker.update_detections(_det([[1.4, 0], [1.6, 0]]), 1.0)
+    assert {e.kind for e in s.events} == {"ambiguous"} and (s.quality[s.present] < 0.5).all()
+
+
+def test_tracker_bad_arguments():
+    with pytest.raises(ValueError, match="n_max"):
+        Tracker(CAL, n_max=0, max_step_um=1.0)
+    with pytest.raises(ValueError, match="max_step_um"):
+        Tracker(CAL, n_max=3, max_step_um=-1.0)
+    tracker = Tracker(CAL, n_max=3, max_step_um=1.0)
+    tracker.update_detections(_det([[0, 0]]), 1.0)
+    with pytest.raises(ValueError, match="increase"):
+        tracker.update_detections(_det([[0, 0]]), 1.0)
+    with pytest.raises(ValueError, match="TrackingConfig.min_quality"):
+        TrackingConfig(min_quality=2.0)
+    with pytest.raises(TypeError):
+        TrackingConfig(cap_leads=True)
