@@ -93,10 +93,12 @@ class DeviceTransform:
     def __post_init__(self) -> None:
         m = np.asarray(self.matrix, dtype=np.float64)
         if m.shape != (2, 2) or not np.isfinite(m).all() or abs(np.linalg.det(m)) < 1e-12:
-            raise ValueError(f"DeviceTransform.matrix must be an invertible finite 2 x 2, got {self.matrix!r}")
+            raise ValueError(f"DeviceTransform.matrix must be an invertible finite 2 x 2, "
+                             f"got {self.matrix!r}")
         o = np.asarray(self.offset_dev, dtype=np.float64)
         if o.shape != (2,) or not np.isfinite(o).all():
-            raise ValueError(f"DeviceTransform.offset_dev must be two finite numbers, got {self.offset_dev!r}")
+            raise ValueError(f"DeviceTransform.offset_dev must be two finite numbers, "
+                             f"got {self.offset_dev!r}")
         object.__setattr__(self, "matrix", tuple(map(tuple, m.tolist())))
         object.__setattr__(self, "offset_dev", tuple(o.tolist()))
         if self.bounds_dev is not None:

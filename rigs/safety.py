@@ -101,7 +101,8 @@ class Interlock:
     def __init__(self, driver, clock: Clock, config: InterlockConfig | None = None) -> None:
         for attr in ("send", "off", "close", "last_pattern"):
             if not hasattr(driver, attr):
-                raise TypeError(f"driver must be a LaserDriver (missing {attr!r}), got {type(driver).__name__}")
+                raise TypeError(f"driver must be a LaserDriver (missing {attr!r}), "
+                                f"got {type(driver).__name__}")
         if not (hasattr(clock, "now_s") and hasattr(clock, "sleep_until")):
             raise TypeError(f"clock must be a Clock, got {type(clock).__name__}")
         self.driver, self.clock = driver, clock
