@@ -312,6 +312,7 @@ class RecordingDriver:
         self.clock = clock
         self.inner = inner if inner is not None else MemoryDriver(clock, **kwargs)
         self.path = os.fspath(path)
+        self._write_lock = threading.Lock()  # the watchdog thread may record an off meanwhile
         self._file: IO[str] | None = open(self.path, "w", encoding="utf-8")
         self._write({"format": LOG_FORMAT, "version": 1})
 
@@ -320,10 +321,11 @@ class RecordingDriver:
         return self.inner.last_pattern
 
     def _write(self, obj: dict) -> None:
-        if self._file is None:
-            raise DriverError("RecordingDriver is closed")
-        self._file.write(json.dumps(obj) + "\n")
-        self._file.flush()
+        with self._write_lock:
+            if self._file is None:
+                raise DriverError("RecordingDriver is closed")
+            self._file.write(json.dumps(obj) + "\n")
+            self._file.flush()
 
     def _record(self, event: str, pattern: SpotPattern) -> None:
         self._write({"t_s": self.clock.now_s(), "event": event, "pos_um": pattern.pos_um.tolist(),
@@ -350,8 +352,9 @@ class RecordingDriver:
             self.inner.close()
         finally:
             self._record("close", SpotPattern.empty())
-            self._file.close()
-            self._file = None
+            with self._write_lock:
+                self._file.close()
+                self._file = None
 
     def __enter__(self):
         return self
