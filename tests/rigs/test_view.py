@@ -16,25 +16,16 @@ import cv2
 import numpy as np
 import pytest
 
+from swarm_rl.rigs.calibration import Calibration
 from swarm_rl.rigs.view import (COLOURS, STATUS_FIELDS, LiveView, LiveViewConfig, OverlayConfig,
                                 VideoRecorder, ViewState, draw_overlay, scale_bar_um)
 
 H_PX, W_PX = 800, 900
 
 
-class YDownCalibration:
-    """Stand-in: 2 px per um, origin at column 300 / row 400, image y down (no rotation)."""
-
-    origin_px = np.array([300.0, 400.0])
-    px_per_um = 2.0
-
-    def um_to_px(self, xy_um):
-        xy_um = np.asarray(xy_um, dtype=np.float64)
-        return np.stack([self.origin_px[0] + self.px_per_um * xy_um[..., 0],
-                         self.origin_px[1] - self.px_per_um * xy_um[..., 1]], axis=-1)
-
-
-CAL = YDownCalibration()
+# 2 px per um, um origin at column 300 / row 400, image y down, no rotation: the pixels the tests
+# expect are written out by hand in _expected_px, independently of the calibration's code
+CAL = Calibration(um_per_px=0.5, offset_um=(-150.0, 200.0), y_down=True)
 
 
 def _blank(grey=30):
@@ -61,6 +52,27 @@ def test_spot_lands_on_its_calibrated_pixel_not_on_the_mirrored_ones():
     assert _colour_at(img, _expected_px(*spot_um)) == COLOURS["spot"]
     for mirrored_um in [(120.0, -80.0), (-120.0, 80.0), (80.0, 120.0)]:
         assert _colour_at(img, _expected_px(*mirrored_um)) == (30, 30, 30), mirrored_um
+
+
+def test_expected_pixels_are_the_calibrations():
+    np.testing.assert_allclose(CAL.um_to_px([[120.0, 80.0]]), [_expected_px(120.0, 80.0)])
+
+
+def test_rotated_calibration_moves_spot_and_heading_alike():
+    cal = Calibration(um_per_px=0.5, rotation_rad=0.4, offset_um=(-150.0, 200.0))
+    heading = 2.0  # rad, CCW in um
+    vs = ViewState(pose_um=[[60.0, 40.0, heading]], spot_pos_um=[[-70.0, 90.0]],
+                   spot_power_uw=[2.7])
+    img = draw_overlay(_blank(), cal, vs, OverlayConfig(heading_length_um=8.0, label_robots=False))
+    assert _colour_at(img, cal.um_to_px(np.array([-70.0, 90.0]))) == COLOURS["spot"]
+    assert _colour_at(img, cal.um_to_px(np.array([-70.0, -90.0]))) == (30, 30, 30)
+    # the tick runs along the calibration's own angle conversion (a separate code path)
+    centre_px = cal.um_to_px(np.array([60.0, 40.0]))
+    a_px = float(cal.angle_um_to_px(heading))
+    along_px = centre_px + 10.0 * np.array([np.cos(a_px), np.sin(a_px)])  # 5 um out
+    mirrored_px = centre_px + 10.0 * np.array([np.cos(a_px), -np.sin(a_px)])
+    assert _colour_at(img, along_px) == COLOURS["heading"]
+    assert _colour_at(img, mirrored_px) == (30, 30, 30)
 
 
 def test_heading_tick_points_counter_clockwise_in_um_frame():
@@ -111,13 +123,14 @@ def test_rod_ends_and_centre_through_the_calibration():
 
 
 def test_field_of_view_and_margin_outlines():
-    vs = ViewState(fov_um=(-100.0, -150.0, 200.0, 150.0), fov_margin_um=20.0)
+    vs = ViewState(fov_um=(-100.0, -120.0, 200.0, 170.0), fov_margin_um=20.0)  # no symmetry
     img = draw_overlay(_blank(), CAL, vs)
-    # midpoints of the left edge and of the margin's top edge (off-centre along the other axis)
+    # points on the left edge and on the margin's top and bottom edges
     assert _colour_at(img, _expected_px(-100.0, 40.0)) == COLOURS["fov"]
-    assert _colour_at(img, _expected_px(60.0, 130.0)) == COLOURS["margin"]
-    assert _colour_at(img, _expected_px(60.0, -130.0)) == COLOURS["margin"]
-    assert _colour_at(img, _expected_px(60.0, 0.0)) == (30, 30, 30)
+    assert _colour_at(img, _expected_px(60.0, 150.0)) == COLOURS["margin"]
+    assert _colour_at(img, _expected_px(60.0, -100.0)) == COLOURS["margin"]
+    for y_um in (0.0, -150.0, 100.0):  # inside, and the y-mirrored margin edges
+        assert _colour_at(img, _expected_px(60.0, y_um)) == (30, 30, 30)
 
 
 def test_progress_bar_fills_with_the_time_in_the_action():
