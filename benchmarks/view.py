@@ -20,19 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from swarm_rl.rigs.calibration import Calibration
 from swarm_rl.rigs.view import LiveView, ViewState, VideoRecorder, draw_overlay
-
-
-class _Calibration:
-    """y-down similarity: the field of view (600 x 700 um) fills the frame's height."""
-
-    def __init__(self, size_px: int):
-        self.size_px, self.px_per_um = size_px, size_px / 720.0
-
-    def um_to_px(self, xy_um):
-        xy_um = np.asarray(xy_um, dtype=np.float64)
-        return np.stack([self.size_px / 2 + self.px_per_um * xy_um[..., 0],
-                         self.size_px / 2 - self.px_per_um * xy_um[..., 1]], axis=-1)
 
 
 def _state(n: int, rng) -> ViewState:
@@ -65,7 +54,9 @@ def main():
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 60, (args.size, args.size), dtype=np.uint8)
-    cal, vs = _Calibration(args.size), _state(args.robots, rng)
+    # y down, the 600 x 700 um field of view (plus a border) filling the frame's height
+    cal = Calibration(um_per_px=720.0 / args.size, offset_um=(-360.0, 360.0))
+    vs = _state(args.robots, rng)
     img = draw_overlay(frame, cal, vs)
     print(f"frame {args.size}x{args.size}, {args.robots} robots, {len(vs.spot_pos_um)} spots")
     draw_ms = _median_ms(lambda: draw_overlay(frame, cal, vs), args.repeats)
