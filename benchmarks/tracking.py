@@ -1,0 +1,274 @@
+"""Rig vision accuracy and speed on synthetic frames of known truth (issue: rig vision).
+
+    python benchmarks/tracking.py [--frames 5] [--actions 100] [--frames-per-action 10] [--no-trackpy]
+
+1024 x 1024 frames at 0.5 um/px (a robot is 12 px across), the default MicroscopeCamera (blur,
+shot and read noise, illumination gradient and vignetting, size and contrast jitter), 200 robots
+of which a third are packed in rows along both sides of the rod, touching each other and the
+rod. Timing: detect + link on ONE core (cv2.setNumThreads(1), BLAS threads 1), median per frame.
+The moving episode is the physics engine's experiment preset with random actions, filmed
+``--frames-per-action`` times per 10 s action. trackpy (optional, ``pip install trackpy``) runs
+locate + link on the same frames as an anchor (it gets the flattened |I/I0 - 1| image, on which
+a Janus disc is one bright blob; trackpy has no orientation).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # one core: set before numpy loads its BLAS
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.optimize import linear_sum_assignment  # noqa: E402
+
+from swarm_rl.rigs.calibration import Calibration  # noqa: E402
+from swarm_rl.rigs.camera import CameraConfig, MicroscopeCamera  # noqa: E402
+from swarm_rl.rigs.tracking import Tracker, TrackingWarning, detect  # noqa: E402
+
+CAL = Calibration(0.5, offset_um=(-256.0, 256.0))
+SHAPE = (1024, 1024)
+D_UM = 6.0
+
+
+def packed_scene(rng, n=200, rod=(0.0, 0.0, 0.4), gap_um=0.15, field_um=512.0, margin_um=8.0):
+    """(robots (n, 3), rods (1, 3), packed (n,) bool, touching_rod (n,) bool): n // 3 robots in
+    hexagonal rows along both sides of the rod (the first row touching it, gap ``gap_um``), the
+    rest spread at random, never overlapping."""
+    x, y, phi = rod
+    ax = np.array([np.cos(phi), np.sin(phi)])
+    nrm = np.array([-ax[1], ax[0]])
+    step = D_UM + gap_um
+    pts, first = [], []
+    for k in range(3):
+        for side in (1, -1):
+            off = side * (3.0 + D_UM / 2 + gap_um + k * step * np.sqrt(3) / 2)
+            for u in np.arange(-48 + (k % 2) * step / 2, 48, step):
+                pts.append(np.array([x, y]) + u * ax + off * nrm)
+                first.append(k == 0)
+    n_packed = n // 3
+    out = list(pts[:n_packed])
+    half = field_um / 2 - margin_um
+    while len(out) < n:
+        p = rng.uniform(-half, half, 2)
+        rel = p - [x, y]
+        if np.min(np.hypot(*(np.array(out) - p).T)) < step + 2.0:
+            continue
+        if abs(rel @ ax) < 56 and abs(rel @ nrm) < 3 + D_UM / 2 + 3 * step:
+            continue
+        out.append(p)
+    robots = np.c_[np.array(out), rng.uniform(-np.pi, np.pi, n)]
+    packed = np.arange(n) < n_packed
+    touching = np.zeros(n, bool)
+    touching[:n_packed] = np.array(first[:n_packed])
+    return robots, np.array([[x, y, phi]]), packed, touching
+
+
+def match(truth_xy, found_xy, max_um=3.0):
+    if len(found_xy) == 0:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    d = np.hypot(truth_xy[:, None, 0] - found_xy[None, :, 0], truth_xy[:, None, 1] - found_xy[None, :, 1])
+    r, c = linear_sum_assignment(d)
+    ok = d[r, c] < max_um
+    return r[ok], c[ok], d[r, c][ok]
+
+
+def angle_err_deg(a, b):
+    return np.degrees(np.abs(np.angle(np.exp(1j * (a - b)))))
+
+
+def line(name, value, target, ok):
+    print(f"  {name:<46} {value:<28} target {target:<14} {'met' if ok else 'NOT MET'}")
+
+
+def static_accuracy(args, cam, rng):
+    pos, ori, pos_packed, rod_c, rod_a, times = [], [], [], [], [], []
+    n_truth = n_found = n_false = n_touch = n_touch_found = 0
+    frames = []
+    for _ in range(args.frames):
+        rod = (rng.uniform(-60, 60), rng.uniform(-60, 60), rng.uniform(0, np.pi))
+        robots, rods, packed, touching = packed_scene(rng, rod=rod)
+        frame = cam.render(robots, rods)
+        frames.append((frame, robots))
+        tracker = Tracker(CAL, n_max=256, max_step_um=3.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", TrackingWarning)
+            detect(frame, CAL)  # warm caches
+            t0 = time.perf_counter()
+            det = detect(frame, CAL)
+            tracker.update_detections(det, 0.0)
+            times.append(time.perf_counter() - t0)
+        r, c, d = match(robots[:, :2], det.robots_um[:, :2])
+        n_truth += len(robots)
+        n_found += len(r)
+        n_false += len(det.robots_um) - len(r)
+        n_touch += touching.sum()
+        n_touch_found += touching[r].sum()
+        pos += list(d)
+        pos_packed += list(d[packed[r]])
+        ori += list(angle_err_deg(det.robots_um[c, 2], robots[r, 2]))
+        if len(det.rods_um):
+            k = np.argmin(np.hypot(*(det.rods_um[:, :2] - rods[0, :2]).T))
+            rod_c.append(float(np.hypot(*(det.rods_um[k, :2] - rods[0, :2]))))
+            rod_a.append(float(np.degrees(abs((det.rods_um[k, 2] - rods[0, 2] + np.pi / 2) % np.pi - np.pi / 2))))
+        else:
+            rod_c.append(np.inf)
+            rod_a.append(np.inf)
+    pos, ori = np.array(pos), np.array(ori)
+    recall = n_found / n_truth
+    print(f"\nStatic accuracy: {args.frames} frames x 200 robots ({200 // 3} packed along the rod), 1 rod")
+    line("position error median / p95 (um)", f"{np.median(pos):.3f} / {np.percentile(pos, 95):.3f}",
+         "<= 0.1 / 0.3", np.median(pos) <= 0.1 and np.percentile(pos, 95) <= 0.3)
+    line("  packed robots only: median / p95 (um)",
+         f"{np.median(pos_packed):.3f} / {np.percentile(pos_packed, 95):.3f}", "", True)
+    line("orientation error median / p95 (deg)", f"{np.median(ori):.2f} / {np.percentile(ori, 95):.2f}",
+         "<= 5 / 15", np.median(ori) <= 5 and np.percentile(ori, 95) <= 15)
+    line("rod centre error, worst frame (um)", f"{max(rod_c):.3f}", "<= 0.3", max(rod_c) <= 0.3)
+    line("rod angle error, worst frame (deg)", f"{max(rod_a):.3f}", "<= 0.5", max(rod_a) <= 0.5)
+    line("recall", f"{100 * recall:.1f}% ({n_found}/{n_truth})", ">= 99%", recall >= 0.99)
+    line("robots touching the rod found", f"{n_touch_found}/{n_touch}", "all", n_touch_found == n_touch)
+    line("false detections (no debris)", f"{n_false}", "0", n_false == 0)
+    ms = 1e3 * np.median(times)
+    line("detect + link per frame, 1 core (ms, median)", f"{ms:.1f}", "<= 25", ms <= 25)
+    return frames, pos
+
+
+def debris(args, rng):
+    cam = MicroscopeCamera(CAL, SHAPE, CameraConfig(dust=30), seed=args.seed + 7)
+    robots, rods, _, _ = packed_scene(rng)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrackingWarning)
+        det = detect(cam.render(robots, rods), CAL)
+    r, _, _ = match(robots[:, :2], det.robots_um[:, :2])
+    print(f"  with 30 dust specks: recall {len(r)}/{len(robots)}, false detections {len(det.robots_um) - len(r)}")
+
+
+def episode(args, rng):
+    from swarm_rl.envs.physics import PhysicsParams, step
+
+    params = PhysicsParams.experiment(n_substeps=500 // args.frames_per_action, stop_distance_um=np.inf,
+                                      stop_angle_rad=np.inf)
+    cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 3)
+    robots, rods, _, _ = packed_scene(rng, rod=(0.0, 0.0, 1.0))
+    robots, rods = robots[None], rods[None]
+    tracker = Tracker(CAL, n_max=220, max_step_um=3.0, keep_frames=10)
+    dt_frame = 10.0 / args.frames_per_action
+    slot_of = None
+    changed = np.zeros(robots.shape[1], bool)
+    min_gap = np.full(robots.shape[1], np.inf)
+    lost_frames = 0
+    n_frames = args.actions * args.frames_per_action
+    times = []
+    ambiguous = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrackingWarning)
+        for a in range(args.actions):
+            actions = rng.integers(0, 4, size=(1, robots.shape[1]))
+            for f in range(args.frames_per_action):
+                k = a * args.frames_per_action + f
+                frame = cam.render(robots[0], rods[0])
+                t0 = time.perf_counter()
+                state = tracker.update(frame, k * dt_frame)
+                times.append(time.perf_counter() - t0)
+                ambiguous += sum(e.kind == "ambiguous" for e in state.events)
+                truth = robots[0, :, :2]
+                d = np.hypot(truth[:, None, 0] - truth[None, :, 0], truth[:, None, 1] - truth[None, :, 1])
+                np.fill_diagonal(d, np.inf)
+                min_gap = np.minimum(min_gap, d.min(1))
+                occupied = np.flatnonzero(state.present)
+                r, c, _ = match(truth, state.robots_um[occupied, :2])
+                slots = np.full(len(truth), -1)
+                slots[r] = occupied[c]
+                if slot_of is None:
+                    slot_of = slots.copy()
+                else:
+                    lost_frames += int(((slots < 0) & (slot_of >= 0)).sum())
+                    changed |= (slots >= 0) & (slot_of >= 0) & (slots != slot_of)
+                    fresh = slot_of < 0
+                    slot_of[fresh] = slots[fresh]
+                robots, rods = step(robots, rods, actions, params, rng)
+    apart = min_gap > D_UM + D_UM / 2  # stayed apart by more than one radius
+    print(f"\nMoving episode: {args.actions} actions x {args.frames_per_action} frames "
+          f"({n_frames} frames, {dt_frame:.1f} s apart), experiment preset, random actions")
+    line("identity changes, robots kept > 1 radius apart", f"{int(changed[apart].sum())} of {int(apart.sum())}",
+         "0", changed[apart].sum() == 0)
+    print(f"  identity changes, all robots: {int(changed.sum())} of {len(changed)}; robot-frames not "
+          f"matched to a present slot: {lost_frames}; ambiguous-link events: {ambiguous}")
+    print(f"  tracker.update (detect + link) per frame, 1 core: median {1e3 * np.median(times):.1f} ms")
+
+
+def trackpy_anchor(frames, ours_pos):
+    try:
+        import trackpy as tp
+        import pandas as pd
+    except ImportError:
+        print("\ntrackpy not installed (pip install trackpy, or the bench extra): anchor skipped")
+        return
+    from swarm_rl.rigs.tracking import TrackingConfig, _background
+
+    tp.quiet()
+    pos, times, n_truth, n_found, n_false = [], [], 0, 0, 0
+    feats = []
+    for k, (frame, robots) in enumerate(frames):
+        img = frame.astype(np.float32)
+        bg = _background(img, TrackingConfig())
+        absdev = np.abs(img / bg - 1.0)
+        tp.locate(absdev, 13, minmass=5.0, separation=9)  # warm up
+        t0 = time.perf_counter()
+        f = tp.locate(absdev, 13, minmass=5.0, separation=9)
+        times.append(time.perf_counter() - t0)
+        f["frame"] = k
+        feats.append(f)
+        xy_um = CAL.px_to_um(f[["x", "y"]].to_numpy())
+        r, _, d = match(robots[:, :2], xy_um)
+        pos += list(d)
+        n_truth += len(robots)
+        n_found += len(r)
+        n_false += len(f) - len(r)
+    t0 = time.perf_counter()
+    tp.link(pd.concat(feats), search_range=6, memory=3)
+    link_ms = 1e3 * (time.perf_counter() - t0) / len(frames)
+    pos = np.array(pos)
+    print(f"\ntrackpy {tp.__version__} anchor (locate diameter 13 px + link, same frames, |I/I0 - 1| input, 1 core):")
+    print(f"  position error median / p95: {np.median(pos):.3f} / {np.percentile(pos, 95):.3f} um "
+          f"(ours {np.median(ours_pos):.3f} / {np.percentile(ours_pos, 95):.3f}); recall "
+          f"{100 * n_found / n_truth:.1f}%, false {n_false}; no orientation")
+    print(f"  locate {1e3 * np.median(times):.1f} ms + link {link_ms:.1f} ms per frame")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--frames", type=int, default=5, help="static frames for accuracy and timing")
+    p.add_argument("--actions", type=int, default=100, help="actions of the moving episode (0: skip)")
+    p.add_argument("--frames-per-action", type=int, default=10, help="frames per 10 s action (lab: ~33)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-trackpy", action="store_true")
+    args = p.parse_args()
+    cv2.setNumThreads(1)
+    print(f"rig vision benchmark: {SHAPE[0]}x{SHAPE[1]} px at {CAL.um_per_px} um/px, cv2 threads "
+          f"{cv2.getNumThreads()}, OpenCV {cv2.__version__}")
+    print(f"camera: {dataclasses.asdict(CameraConfig())}")
+    rng = np.random.default_rng(args.seed)
+    cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
+    robots, rods, _, _ = packed_scene(rng)
+    cam.render(robots, rods)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        cam.render(robots, rods)
+    print(f"camera render per frame (200 robots, 1 rod): {1e3 * (time.perf_counter() - t0) / 5:.1f} ms")
+    frames, pos = static_accuracy(args, cam, rng)
+    debris(args, rng)
+    if not args.no_trackpy:
+        trackpy_anchor(frames, pos)
+    if args.actions > 0:
+        episode(args, rng)
+
+
+if __name__ == "__main__":
+    main()
