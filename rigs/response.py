@@ -46,7 +46,8 @@ class SpotResponseConfig:
 @dataclass(frozen=True, eq=False)
 class Drive:
     """Per-robot response, arrays (N,): ``speed_um_s`` along the heading, ``turn_rate_rad_s``
-    (CCW positive), ``absorbed_uw`` (summed power landing on the cap, uW; 0 for absent robots)."""
+    (CCW positive), ``absorbed_uw`` (summed power landing on the cap from spots within reach,
+    uW; 0 for absent robots)."""
 
     speed_um_s: np.ndarray
     turn_rate_rad_s: np.ndarray
@@ -131,12 +132,18 @@ class SpotResponse:
         if not np.isfinite(poses_um[present]).all():
             raise ValueError("present robots need finite poses")
         safe = np.where(present[:, None], poses_um, 0.0)
-        to_cap, left = cap_frame(safe[:, 2], self.spots.cap_trails)  # (N, 2) each
         rel = pattern.pos_um[None, :, :] - safe[:, None, :2]  # (N, S, 2)
-        along = np.einsum("nsk,nk->ns", rel, to_cap)
-        lateral = np.einsum("nsk,nk->ns", rel, left)
-        absorbed = self.cap_share(along, lateral) * pattern.power_uw[None, :] * present[:, None]
+        # only pairs within R + 8 widths: farther out the cap share is < 4e-4, far below the
+        # demixing threshold at any clamped power, so the drive is exactly zero there
+        reach = self.spots.robot_radius_um + 8.0 * self.config.spot_width_um
+        i, k = np.nonzero((np.einsum("nsk,nsk->ns", rel, rel) < reach * reach) & present[:, None])
+        to_cap, left = cap_frame(safe[i, 2], self.spots.cap_trails)  # (P, 2) each, P pairs
+        along = np.einsum("pk,pk->p", rel[i, k], to_cap)
+        lateral = np.einsum("pk,pk->p", rel[i, k], left)
+        absorbed = self.cap_share(along, lateral) * pattern.power_uw[k]
         drive = np.clip(absorbed - self.threshold_uw, 0.0, self.config.saturation_uw - self.threshold_uw)
-        speed = self.gain_speed * drive.sum(1)
-        turn = -self._sign * self.gain_turn * (drive * lateral).sum(1) / self.spots.robot_radius_um
-        return Drive(speed, turn, absorbed.sum(1))
+        n = len(poses_um)
+        speed = self.gain_speed * np.bincount(i, drive, minlength=n)
+        turn = (-self._sign * self.gain_turn / self.spots.robot_radius_um) * np.bincount(
+            i, drive * lateral, minlength=n)
+        return Drive(speed, turn, np.bincount(i, absorbed, minlength=n))

@@ -118,3 +118,21 @@ def test_bad_input_is_refused():
         model.respond(np.full((1, 3), np.nan), ONE, SpotPattern.empty())
     with pytest.raises(TypeError, match="SpotPattern"):
         model.respond(POSE, ONE, [])
+
+
+def test_the_reach_cut_changes_nothing_against_all_pairs():
+    model = SpotResponse()
+    rng = np.random.default_rng(5)
+    poses = np.column_stack([rng.uniform(-12, 12, (8, 2)), rng.uniform(-3, 3, 8)])  # crowded
+    pattern = spot_pattern(poses, rng.integers(0, 4, 8), np.ones(8, bool), SpotConfig())
+    got = model.respond(poses, np.ones(8, bool), pattern)
+    # every robot-spot pair, straight from the module docstring's formula
+    heading = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], -1)
+    left = np.stack([-heading[:, 1], heading[:, 0]], -1)
+    rel = pattern.pos_um[None] - poses[:, None, :2]
+    along, lat = (rel * -heading[:, None]).sum(-1), (rel * left[:, None]).sum(-1)
+    d = np.clip(model.cap_share(along, lat) * pattern.power_uw - model.threshold_uw, 0,
+                4.0 - model.threshold_uw)
+    np.testing.assert_allclose(got.speed_um_s, model.gain_speed * d.sum(1), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(got.turn_rate_rad_s, -model.gain_turn * (d * lat).sum(1) / 3.0,
+                               rtol=1e-12, atol=1e-15)  # float rounding only
