@@ -431,7 +431,8 @@ def test_scanner_wants_hello_first_and_keeps_alive_on_its_clock():
         clock.advance(0.9)
         assert not server.check_keepalive(clock.now_s()) and server.laser_on
         clock.advance(0.2)
-        assert server.check_keepalive(clock.now_s()) and not server.laser_on
+        server.check_keepalive(clock.now_s())  # (or the server's own poll got there first)
+        assert not server.laser_on and ("keepalive expired", -1, "OFF") in server.events
         client.sock.close()
 
 
