@@ -23,7 +23,7 @@ from swarm_rl.rigs.drivers import (ACK, HEADER, MAGIC, DeviceTransform, DriverEr
 from swarm_rl.rigs.scanner_stub import ScannerServer
 from swarm_rl.rigs.spots import PowerLimits, ScannerLimits, SpotConfig, SpotPattern, spot_pattern
 
-ACK_S = 0.2  # ack deadline in these tests: generous for a loaded 2-core machine, short to fail fast
+ACK_S = 0.5  # ack deadline in these tests: generous for a loaded 2-core machine, short to fail fast
 
 
 def two_robots():

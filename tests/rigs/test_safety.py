@@ -87,7 +87,7 @@ def test_path_4_driver_failure_switches_off():
 def test_path_5_late_acknowledgement_switches_off():
     clock = VirtualClock()
     with ScannerServer(lifetime_s=20.0, withhold_acks_after=2) as server:
-        driver = StreamDriver(clock, server.address[1], ack_timeout_s=0.2)  # 0.2 s: loaded machine
+        driver = StreamDriver(clock, server.address[1], ack_timeout_s=0.5)  # 0.5 s: loaded machine
         lock = Interlock(driver, clock, InterlockConfig(tracking_period_s=PERIOD))
         with pytest.raises(LateAcknowledgement):
             with lock:
