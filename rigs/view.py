@@ -60,6 +60,7 @@ COLOURS: Mapping[str, tuple[int, int, int]] = types.MappingProxyType({
 })
 """Overlay colours, BGR (OpenCV order), by what they mark."""
 
+_HALF_SHADOW = np.array(COLOURS["shadow"], np.uint8) // 2
 _TEXT_FONT = cv2.FONT_HERSHEY_SIMPLEX
 _SHIFT = 4  # sub-pixel bits for cv2 drawing: coordinates in 1/16 px
 
@@ -243,6 +244,11 @@ def _fixed(xy_px) -> tuple[int, int]:
     return tuple(int(v) for v in np.round(np.asarray(xy_px) * (1 << _SHIFT)))
 
 
+def _fixed_all(values_px: np.ndarray) -> list:
+    """Pixel values (n,) or (n, 2) in cv2's fixed point, as Python ints (lists of lists)."""
+    return np.round(np.asarray(values_px) * (1 << _SHIFT)).astype(np.int64).tolist()
+
+
 def _px_per_um(calibration, at_um: np.ndarray) -> float:
     """Mean image scale around ``at_um``, px per um, measured through the calibration."""
     step_um = 10.0
@@ -267,9 +273,10 @@ def _text(img, text: str, org_px, scale: float, colour, thickness: int):
     pad = max(1, thickness)
     x0, y0 = max(org[0] - pad, 0), max(org[1] - th - pad, 0)
     x1, y1 = min(org[0] + tw + pad, img.shape[1]), min(org[1] + base + pad, img.shape[0])
-    if x1 > x0 and y1 > y0:
+    if x1 > x0 and y1 > y0:  # the shadow colour at 50%
         roi = img[y0:y1, x0:x1]
-        roi[...] = (roi + np.array(COLOURS["shadow"], np.uint16)) // 2  # the shadow at 50%
+        np.right_shift(roi, 1, out=roi)
+        roi += _HALF_SHADOW
     cv2.putText(img, text, org, _TEXT_FONT, scale, colour, thickness, cv2.LINE_AA)
 
 
@@ -356,14 +363,17 @@ def _draw_robots(img, calibration, vs: ViewState, config: OverlayConfig, s: floa
     tip_all_px = probe_px[:, 0] + tick_px * np.maximum(1.0, 2.0 * radius_px[:, None]
                                                         / np.maximum(tick_len_px, 1e-9))
     thick = max(1, int(round(2 * s)))
+    # cv2's fixed-point coordinates for all robots at once (per-item rounding costs more)
+    centre_fx = _fixed_all(probe_px[:, 0])
+    tip_fx = _fixed_all(tip_all_px)
+    ring_fx = _fixed_all(radius_px)
+    over_fx = _fixed_all(radius_px + 3 * thick)
     for k, i in enumerate(rows):
-        c_px, tip_px = probe_px[k, 0], tip_all_px[k]
+        c = tuple(centre_fx[k])
         if vs.overridden[i]:
-            r_over = int(round((radius_px[k] + 3 * thick) * (1 << _SHIFT)))
-            cv2.circle(img, _fixed(c_px), r_over, COLOURS["overridden"], 2 * thick, cv2.LINE_AA, _SHIFT)
-        cv2.circle(img, _fixed(c_px), int(round(radius_px[k] * (1 << _SHIFT))), COLOURS["robot"],
-                   thick, cv2.LINE_AA, _SHIFT)
-        cv2.line(img, _fixed(c_px), _fixed(tip_px), COLOURS["heading"], thick, cv2.LINE_AA, _SHIFT)
+            cv2.circle(img, c, over_fx[k], COLOURS["overridden"], 2 * thick, cv2.LINE_AA, _SHIFT)
+        cv2.circle(img, c, ring_fx[k], COLOURS["robot"], thick, cv2.LINE_AA, _SHIFT)
+        cv2.line(img, c, tuple(tip_fx[k]), COLOURS["heading"], thick, cv2.LINE_AA, _SHIFT)
     _draw_spots(img, calibration, vs, config, s)
     if config.label_robots:
         _draw_labels(img, vs, rows, probe_px[:, 0], radius_px, s)
@@ -375,21 +385,23 @@ def _draw_spots(img, calibration, vs: ViewState, config: OverlayConfig, s: float
     spot_px = _to_px(calibration, vs.spot_pos_um)
     # disc area proportional to power, so the brighter spot of a turn is visibly the bigger one
     r_px = config.spot_radius_px * s * np.sqrt(vs.spot_power_uw / config.spot_power_ref_uw)
-    for p_px, r in zip(spot_px, np.maximum(r_px, 1.5)):
-        cv2.circle(img, _fixed(p_px), int(round(r * (1 << _SHIFT))), COLOURS["spot"], -1,
-                   cv2.LINE_AA, _SHIFT)
+    for p_fx, r_fx in zip(_fixed_all(spot_px), _fixed_all(np.maximum(r_px, 1.5))):
+        cv2.circle(img, tuple(p_fx), r_fx, COLOURS["spot"], -1, cv2.LINE_AA, _SHIFT)
 
 
 def _draw_labels(img, vs: ViewState, rows, centre_px, radius_px, s: float):
     scale, thick = 0.5 * s, max(1, int(round(1.2 * s)))
     line_px = 16 * s
-    for k, i in enumerate(rows):
-        x_px = centre_px[k, 0] + radius_px[k] + 3 * s
-        y_px = centre_px[k, 1] - radius_px[k]
+    x_all = (centre_px[:, 0] + radius_px + 3 * s).tolist()
+    y_all = (centre_px[:, 1] - radius_px).tolist()
+    powers = [[] for _ in range(len(vs.pose_um))]
+    for owner, p in zip(vs.spot_owner.tolist(), vs.spot_power_uw.tolist()):
+        if owner >= 0:
+            powers[owner].append(p)
+    for x_px, y_px, i in zip(x_all, y_all, rows.tolist()):
         _text(img, str(int(vs.slot_id[i])), (x_px, y_px), scale, COLOURS["label"], thick)
-        owned = vs.spot_power_uw[vs.spot_owner == i]
-        if len(owned):
-            text = "/".join(f"{p:.1f}" for p in owned) + " uW"
+        if powers[i]:
+            text = "/".join(f"{p:.1f}" for p in powers[i]) + " uW"
             _text(img, text, (x_px, y_px + line_px), 0.85 * scale, COLOURS["power"], thick)
 
 
