@@ -90,30 +90,25 @@ def next_double(state):
     return float(next_u64(state) >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
+@njit(cache=True, inline="always")
+def _ziggurat_word(r):
+    """Layer index, 52-bit magnitude and signed candidate draw of a first ziggurat word r."""
+    idx = np.intp(r & np.uint64(0xFF))
+    r = r >> np.uint64(8)
+    rabs = (r >> np.uint64(1)) & _MASK52
+    x = float(rabs) * _WI[idx]
+    if r & np.uint64(1):
+        x = -x
+    return idx, rabs, x
+
+
 @njit(cache=True)
 def standard_normal(state):
     """One N(0, 1) draw (ziggurat; ~99% of draws take the one-word fast path)."""
-    while True:
-        r = next_u64(state)
-        idx = np.intp(r & np.uint64(0xFF))
-        r = r >> np.uint64(8)
-        sign = r & np.uint64(1)
-        rabs = (r >> np.uint64(1)) & _MASK52
-        x = float(rabs) * _WI[idx]
-        if sign:
-            x = -x
-        if rabs < _KI[idx]:
-            return x
-        if idx == 0:
-            while True:
-                xx = -_ZIG_INV_R * math.log1p(-next_double(state))
-                yy = -math.log1p(-next_double(state))
-                if yy + yy > xx * xx:
-                    if (rabs >> np.uint64(8)) & np.uint64(1):
-                        return -(_ZIG_R + xx)
-                    return _ZIG_R + xx
-        elif (_FI[idx - 1] - _FI[idx]) * next_double(state) + _FI[idx] < math.exp(-0.5 * x * x):
-            return x
+    idx, rabs, x = _ziggurat_word(next_u64(state))
+    if rabs < _KI[idx]:
+        return x
+    return _finish_normal(state, idx, rabs, x)
 
 
 @njit(cache=True)
@@ -142,12 +137,7 @@ def fill_normals(state, out, count):
         s0 ^= s3
         s2 ^= t
         s3 = _rotl(s3, 45)
-        idx = np.intp(r & np.uint64(0xFF))
-        r = r >> np.uint64(8)
-        rabs = (r >> np.uint64(1)) & _MASK52
-        x = float(rabs) * _WI[idx]
-        if r & np.uint64(1):
-            x = -x
+        idx, rabs, x = _ziggurat_word(r)
         if rabs < _KI[idx]:
             out[k] = x
             continue
@@ -172,13 +162,7 @@ def _finish_normal(state, idx, rabs, x):
                     return _ZIG_R + xx
         elif (_FI[idx - 1] - _FI[idx]) * next_double(state) + _FI[idx] < math.exp(-0.5 * x * x):
             return x
-        # rejected: draw a fresh first word, as standard_normal's loop does
-        r = next_u64(state)
-        idx = np.intp(r & np.uint64(0xFF))
-        r = r >> np.uint64(8)
-        rabs = (r >> np.uint64(1)) & _MASK52
-        x = float(rabs) * _WI[idx]
-        if r & np.uint64(1):
-            x = -x
+        # rejected: draw a fresh first word, as standard_normal does
+        idx, rabs, x = _ziggurat_word(next_u64(state))
         if rabs < _KI[idx]:
             return x

@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from swarm_rl.envs import kernels
+from swarm_rl.envs import forces, kernels
 from swarm_rl.envs import lockstep as _lockstep
 from swarm_rl.envs.noise import draw_keys
 
-__all__ = ["PhysicsParams", "StepInfo", "step", "N_ACTIONS"]
+__all__ = ["PhysicsParams", "StepInfo", "step", "drive", "N_ACTIONS"]
 
 N_ACTIONS = 4
 """0 stationary, 1 forward, 2 turn left (CCW, +theta), 3 turn right (CW, -theta)."""
@@ -209,39 +209,59 @@ class StepInfo:
     engine printed a line for each; a nonzero count means overlapping bodies."""
 
 
-def _pack_params(p: PhysicsParams) -> np.ndarray:
-    """The kernels' float64 parameter vector of ``p`` (a fresh copy of a per-params cache)."""
-    return _packed_params(p).copy()
+def _pack_params(p: PhysicsParams, *, stop_rule: bool = True) -> np.ndarray:
+    """The kernels' parameter record of ``p``: a (1,) :data:`forces.PARAMS_DTYPE` array (a fresh
+    copy of a per-params cache); ``stop_rule=False`` switches the rig's stop rule off."""
+    return _packed_params(p, stop_rule).copy()
 
 
 @functools.lru_cache(maxsize=64)
-def _packed_params(p: PhysicsParams) -> np.ndarray:
-    prm = np.zeros(kernels.N_PARAMS)
-    prm[kernels.P_DT] = p.dt_s
-    prm[kernels.P_ZETA] = p.zeta_c
-    prm[kernels.P_ZPAR] = p.zeta_par
-    prm[kernels.P_ZPERP] = p.zeta_perp
-    prm[kernels.P_ZROT] = p.zeta_rot
-    prm[kernels.P_SIGMA] = p.sigma_c_um
-    prm[kernels.P_FMAX] = p.force_cap
-    prm[kernels.P_EPS12] = 12.0 * p.zeta_c  # eps = zeta_c in the authors' engine
-    prm[kernels.P_D] = p.bead_spacing_um
-    prm[kernels.P_MUT] = p.tangential_removal
-    prm[kernels.P_MUF] = p.friction_mu
-    prm[kernels.P_VF] = p.v_forward_um_s
-    prm[kernels.P_VT] = p.v_turn_um_s
-    prm[kernels.P_OMEGA] = p.omega_turn_rad_s
+def _packed_params(p: PhysicsParams, stop_rule: bool = True) -> np.ndarray:
+    dt = p.dt_s
+    zeta = p.zeta_c
+    sigma = p.sigma_c_um
+    d = p.bead_spacing_um
     # noise amplitudes per substep, as velocities: sqrt(2 D / dt)
-    prm[kernels.P_RM] = math.sqrt(2.0 * p.d_t_um2_s / p.dt_s)
-    prm[kernels.P_RR] = math.sqrt(2.0 * p.d_r_rad2_s / p.dt_s)
-    prm[kernels.P_RRS] = math.sqrt(2.0 * p.d_r_stationary_rad2_s / p.dt_s)
-    prm[kernels.P_SV] = p.speed_noise_um_s
-    prm[kernels.P_RTURN] = math.sqrt(2.0 * p.d_t_turn_um2_s / p.dt_s)
-    prm[kernels.P_STOPD] = p.stop_distance_um
-    prm[kernels.P_STOPA] = p.stop_angle_rad
-    prm[kernels.P_SKIN] = p.skin_um
-    prm[kernels.P_RCAP2] = _cap_radius2(p)
-    return prm
+    rm = math.sqrt(2.0 * p.d_t_um2_s / dt)
+    sv = p.speed_noise_um_s
+    rturn = math.sqrt(2.0 * p.d_t_turn_um2_s / dt)
+    stop_d = p.stop_distance_um if stop_rule else math.inf
+    stop_a = p.stop_angle_rad if stop_rule else math.inf
+    rod_len = d * (p.n_beads - 1)
+    values = dict(
+        dt=dt, zeta=zeta, inv_zeta=1.0 / zeta, dt_zeta=dt / zeta, zeta_par=p.zeta_par,
+        zeta_perp=p.zeta_perp, zeta_rot=p.zeta_rot, sigma=sigma, sigma2=sigma * sigma,
+        fmax=p.force_cap,
+        eps12=12.0 * zeta,  # eps = zeta_c in the authors' engine
+        rcap2=_cap_radius2(p), d=d, inv_d=1.0 / d, c_beads=0.5 * (p.n_beads - 1),
+        rod_len=rod_len, lim=0.5 * rod_len + sigma, keep_t=1.0 - p.tangential_removal,
+        mu_f=p.friction_mu, rm=rm, rr=math.sqrt(2.0 * p.d_r_rad2_s / dt),
+        rrs=math.sqrt(2.0 * p.d_r_stationary_rad2_s / dt),
+        s_par_fwd=math.sqrt(rm * rm + sv * sv),  # noise along the heading, forward
+        s_par_turn=math.sqrt(rm * rm + sv * sv + rturn * rturn),  # ... turning
+        s_perp_turn=math.sqrt(rm * rm + rturn * rturn),  # across the heading, turning
+        stop_d2=stop_d * stop_d, stop_a=stop_a,
+        rc2=(sigma + p.skin_um) * (sigma + p.skin_um), half_skin2=0.25 * p.skin_um * p.skin_um,
+        n_beads=p.n_beads, check_every=p.stop_check_every,
+        use_stop=math.isfinite(stop_d * stop_d) or math.isfinite(stop_a),
+    )
+    rec = np.zeros(1, dtype=forces.PARAMS_DTYPE)
+    for name, value in values.items():
+        rec[name] = value
+    rec.flags.writeable = False
+    return rec
+
+
+@functools.lru_cache(maxsize=64)
+def _action_drives(p: PhysicsParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per action id: the drive speed (um/s), turning rate (rad/s) and noise class."""
+    v = np.array([0.0, p.v_forward_um_s, p.v_turn_um_s, p.v_turn_um_s])
+    w = np.array([0.0, 0.0, p.omega_turn_rad_s, -p.omega_turn_rad_s])
+    c = np.array([forces.STATIONARY, forces.FORWARD, forces.TURNING, forces.TURNING],
+                 dtype=np.int64)
+    for a in (v, w, c):
+        a.flags.writeable = False
+    return v, w, c
 
 
 def _cap_radius2(p: PhysicsParams) -> float:
@@ -383,17 +403,161 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
         noisy = False
     capped = np.zeros(w, dtype=np.int64)
     starts = _lockstep_groups(robots, rods, obst) if lockstep and w > 1 else None
+    table_v, table_w, table_c = _action_drives(params)
+    _simulate(robots, rods, table_v[acts], table_w[acts], table_c[acts], pres, obst, keys, noisy,
+              _pack_params(params), params.n_substeps, capped, starts)
+    if return_info:
+        return robots, rods, StepInfo(noise_keys=keys if noisy else None, capped_contacts=capped)
+    return robots, rods
+
+
+def _simulate(robots, rods, speed, turn, cls, pres, obst, keys, noisy, prm, n_sub, capped,
+              starts):
+    """Run the kernels in place on validated arrays: lock-step groups ``starts`` (G + 1,), or
+    one world at a time where None."""
     if starts is not None:
         # groups differ in cost (how many worlds, how many contacts): hand them out one by one
         with numba.parallel_chunksize(1):
-            _lockstep.simulate_groups(robots, rods, acts, pres, obst, keys, noisy,
-                                      _pack_params(params), params.n_substeps, params.n_beads,
-                                      params.stop_check_every, capped, starts)
+            _lockstep.simulate_groups(robots, rods, speed, turn, cls, pres, obst, keys, noisy, prm,
+                                      n_sub, capped, starts)
+    elif robots.shape[0] == 1:  # no thread-pool dispatch for one world
+        kernels.simulate_serial(robots, rods, speed, turn, cls, pres, obst, keys, noisy, prm,
+                                n_sub, capped)
     else:
-        run = kernels.simulate_serial if w == 1 else kernels.simulate
         with numba.parallel_chunksize(1):  # worlds differ in cost (contacts): one by one
-            run(robots, rods, acts, pres, obst, keys, noisy, _pack_params(params),
-                params.n_substeps, params.n_beads, params.stop_check_every, capped)
+            kernels.simulate(robots, rods, speed, turn, cls, pres, obst, keys, noisy, prm, n_sub,
+                             capped)
+
+
+def _check_present(present, w: int, n: int) -> np.ndarray:
+    if present is None:
+        return np.ones((w, n), dtype=np.bool_)
+    pres = np.asarray(present)
+    if pres.dtype != np.bool_:
+        raise TypeError(f"present must be a bool array, got dtype {pres.dtype}")
+    if pres.shape != (w, n):
+        raise ValueError(f"present must have shape (W, N) = {(w, n)}, got {pres.shape}")
+    return np.ascontiguousarray(pres)
+
+
+def _check_obstacles(obstacles, w: int) -> np.ndarray:
+    if obstacles is None:
+        return np.zeros((w, 0, 2))
+    obst = np.asarray(obstacles, dtype=np.float64)
+    if obst.ndim == 2 and obst.shape[-1] == 2:
+        obst = np.broadcast_to(obst, (w,) + obst.shape)
+    elif not (obst.ndim == 3 and obst.shape[-1] == 2 and obst.shape[0] == w):
+        raise ValueError(f"obstacles must have shape (K, 2) or (W, K, 2) with W = {w}, got {obst.shape}")
+    obst = np.ascontiguousarray(obst)
+    if not np.isfinite(obst).all():
+        raise ValueError("obstacles contain NaN or inf")
+    return obst
+
+
+def _noise_keys(rng, noise_keys, w: int) -> tuple[np.ndarray, bool]:
+    """(W,) uint64 keys and whether the step is noisy."""
+    if noise_keys is not None:
+        keys = np.asarray(noise_keys)
+        if keys.shape != (w,) or not np.issubdtype(keys.dtype, np.integer):
+            raise ValueError(f"noise_keys must be (W,) = ({w},) integers, got {keys.shape} {keys.dtype}")
+        return np.ascontiguousarray(keys.astype(np.uint64, copy=False)), True
+    if rng is not None:
+        return draw_keys(rng, w), True
+    return np.zeros(w, dtype=np.uint64), False
+
+
+def _check_drive(name: str, value, w: int, n: int) -> np.ndarray:
+    arr = np.asarray(value)
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)) \
+            or arr.dtype == np.bool_:
+        raise TypeError(f"{name} must be a real numeric array, got dtype {arr.dtype}")
+    if arr.shape != (w, n):
+        raise ValueError(f"{name} must have shape (W, N) = {(w, n)}, got {arr.shape}")
+    out = np.ascontiguousarray(arr, dtype=np.float64)
+    if not np.isfinite(out).all():
+        bad = np.argwhere(~np.isfinite(out))[0]
+        raise ValueError(f"{name} contains NaN or inf (first at robot {tuple(int(b) for b in bad)})")
+    return out
+
+
+def drive(robots, rods, speed_um_s, turn_rate_rad_s, params: PhysicsParams, *, n_substeps: int,
+          rng: np.random.Generator | None = None, present=None, obstacles=None, noise_class=None,
+          noise_keys=None, return_info: bool = False):
+    """Advance W independent worlds by ``n_substeps`` substeps of a continuous drive: each robot
+    propels along its heading at ``speed_um_s`` and turns at ``turn_rate_rad_s`` (for
+    ``n_substeps * params.dt_s`` seconds), through the same kernel as :func:`step`.
+
+    This is the rig emulator's input (a spot-response model turns laser spots into drives).
+    :func:`step` with an action id equals ``drive`` with that action's values, bit for bit: action
+    0 = speed 0, turn 0, class STATIONARY; 1 = ``v_forward_um_s``, 0, FORWARD; 2 / 3 =
+    ``v_turn_um_s``, +/- ``omega_turn_rad_s``, TURNING; with ``n_substeps = params.n_substeps``
+    and the same noise keys, where ``step`` runs without the stop rule (``drive`` never applies
+    the stop rule: the caller's control loop stops a robot by changing its drive between calls).
+
+    Args:
+        robots: (W, N, 3) x_um, y_um, theta_rad.
+        rods: (W, R, 3) centre X_um, Y_um and axis angle phi_rad (R may be 0).
+        speed_um_s: (W, N) propulsion speed along the heading (cos theta, sin theta), um/s
+            (negative: backwards).
+        turn_rate_rad_s: (W, N) turning rate, rad/s (positive: CCW, +theta).
+        params: the model (``dt_s``, drags, contacts, noise); its ``n_substeps`` and stop-rule
+            fields are not used.
+        n_substeps: substeps to integrate (>= 1).
+        rng: ``numpy.random.Generator`` for noise (one 64-bit key per world); None: noiseless.
+        present: (W, N) bool, as in :func:`step` (absent robots exert and feel nothing and keep
+            their state; their drive is ignored). Default all present.
+        obstacles: (K, 2) shared or (W, K, 2) per world, fixed points in um.
+        noise_class: (W, N) integers choosing each robot's noise (``swarm_rl.envs.forces``):
+            0 STATIONARY: translational diffusion ``d_t_um2_s``, rotational
+            ``d_r_stationary_rad2_s``, no speed noise; the drive must be zero. 1 FORWARD:
+            ``d_t_um2_s``, ``d_r_rad2_s``, white speed noise ``speed_noise_um_s`` along the
+            heading. 2 TURNING: as FORWARD plus the extra translational diffusion
+            ``d_t_turn_um2_s``. Default: 0 where speed and turn are both 0, 2 where the turn is
+            nonzero, 1 otherwise (a pure translation).
+        noise_keys: (W,) uint64 keys of an earlier call (``StepInfo.noise_keys``) to replay its
+            noise; overrides ``rng``.
+        return_info: also return a :class:`StepInfo`.
+
+    Returns:
+        New arrays ``(robots, rods)`` (float64), or ``(robots, rods, info)``. Inputs are never
+        modified. Worlds run one at a time (no lock-step grouping).
+    """
+    if not isinstance(params, PhysicsParams):
+        raise TypeError(f"params must be a PhysicsParams, got {type(params).__name__}")
+    if not isinstance(n_substeps, (int, np.integer)) or isinstance(n_substeps, bool) or n_substeps < 1:
+        raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
+    robots = _as_state("robots", robots, 3, 3)
+    rods = _as_state("rods", rods, 3, 3)
+    w, n = robots.shape[:2]
+    if rods.shape[0] != w:
+        raise ValueError(f"rods has {rods.shape[0]} worlds but robots has {w}")
+    speed = _check_drive("speed_um_s", speed_um_s, w, n)
+    turn = _check_drive("turn_rate_rad_s", turn_rate_rad_s, w, n)
+    if noise_class is None:
+        cls = np.where(turn != 0.0, forces.TURNING,
+                       np.where(speed != 0.0, forces.FORWARD, forces.STATIONARY))
+    else:
+        cls = np.asarray(noise_class)
+        if not np.issubdtype(cls.dtype, np.integer):
+            raise TypeError(f"noise_class must be integers in 0..2, got dtype {cls.dtype}")
+        if cls.shape != (w, n):
+            raise ValueError(f"noise_class must have shape (W, N) = {(w, n)}, got {cls.shape}")
+        bad = (cls < forces.STATIONARY) | (cls > forces.TURNING)
+        if bad.any():
+            at = tuple(int(b) for b in np.argwhere(bad)[0])
+            raise ValueError(f"noise_class must be in 0..2, got {int(cls[at])} at {at}")
+        moving = (cls == forces.STATIONARY) & ((speed != 0.0) | (turn != 0.0))
+        if moving.any():
+            at = tuple(int(b) for b in np.argwhere(moving)[0])
+            raise ValueError(f"noise_class 0 (stationary) needs zero speed and turn, got speed "
+                             f"{speed[at]} um/s, turn {turn[at]} rad/s at {at}")
+    cls = np.ascontiguousarray(cls, dtype=np.int64)
+    pres = _check_present(present, w, n)
+    obst = _check_obstacles(obstacles, w)
+    keys, noisy = _noise_keys(rng, noise_keys, w)
+    capped = np.zeros(w, dtype=np.int64)
+    _simulate(robots, rods, speed, turn, cls, pres, obst, keys, noisy,
+              _pack_params(params, stop_rule=False), int(n_substeps), capped, None)
     if return_info:
         return robots, rods, StepInfo(noise_keys=keys if noisy else None, capped_contacts=capped)
     return robots, rods
