@@ -7,13 +7,16 @@ frame into a fixed slot table that the rig's control loop and the policy read.
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import dataclass, field, fields
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 
 from swarm_rl.rigs.calibration import Calibration
 
@@ -50,6 +53,11 @@ class TrackingConfig:
     min_edge: float = 0.015
     """Lowest gradient counted as an edge, relative intensity per px (floors edge_snr on very
     clean frames)."""
+    candidates: Literal["template", "votes"] = "template"
+    """How robots are first found: peaks of a steerable matched filter ('template') or of
+    radial-symmetry edge votes ('votes')."""
+    min_score: float = 0.4
+    """Matched-filter score a candidate needs (1 = the generic robot's own score)."""
     min_votes: float = 0.3
     """Edge votes a robot needs at its centre, as a fraction of what a whole, isolated disc gets
     (its circumference times a 3 px wide edge)."""
@@ -59,6 +67,12 @@ class TrackingConfig:
     min_body_contrast: float = 0.03
     """Mean brightening of the uncapped half over the background a robot needs (bright-field
     silica is brighter than the background; set it below -1 to switch the test off)."""
+    min_match: float = 0.6
+    """Normalised correlation with the robot template (learned from the frame's isolated robots)
+    a detection needs, in [-1, 1]."""
+    deblend_passes: int = 2
+    """Passes that subtract the robots found so far and look for more in the residual (finds
+    robots hidden in packed clusters; 0 = one pass)."""
     refine_iterations: int = 3
     """Iterations of the sub-pixel centre refinement."""
     rod_threshold: float = 0.15
@@ -76,7 +90,8 @@ class TrackingConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"TrackingConfig.{name} must be a positive number, got {v!r}")
         for name, lo, hi in (("min_votes", 0.0, 1.0), ("min_cap_contrast", 0.0, 2.0),
-                             ("rod_threshold", 0.0, 1.0), ("min_quality", 0.0, 1.0)):
+                             ("rod_threshold", 0.0, 1.0), ("min_quality", 0.0, 1.0),
+                             ("min_match", -1.0, 1.0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo <= v <= hi):
                 raise ValueError(f"TrackingConfig.{name} must be in [{lo}, {hi}], got {v!r}")
@@ -84,10 +99,12 @@ class TrackingConfig:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ValueError(f"TrackingConfig.min_body_contrast must be a finite number, got {v!r}")
         for name, lo, hi in (("background_degree", 0, 6), ("background_block_px", 4, 256),
-                             ("refine_iterations", 1, 20)):
+                             ("refine_iterations", 1, 20), ("deblend_passes", 0, 5)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not (lo <= v <= hi):
                 raise ValueError(f"TrackingConfig.{name} must be an int in [{lo}, {hi}], got {v!r}")
+        if self.candidates not in get_args(TrackingConfig.__annotations__["candidates"]) and self.candidates not in ("template", "votes"):
+            raise ValueError(f"TrackingConfig.candidates must be 'template' or 'votes', got {self.candidates!r}")
         if not isinstance(self.cap_trails, bool):
             raise TypeError(f"TrackingConfig.cap_trails must be a bool, got {self.cap_trails!r}")
 
@@ -148,6 +165,17 @@ def _as_frame(frame) -> tuple[np.ndarray, float | None]:
     return img, full
 
 
+@functools.lru_cache(maxsize=8)
+def _poly_basis(h: int, w: int, gh: int, gw: int, deg: int) -> np.ndarray:
+    """(gh * gw, terms) monomials x^i y^j, i + j <= deg, at the block centres in [-1, 1]."""
+    yc = ((np.arange(gh) + 0.5) * h / gh - 0.5 - (h - 1) / 2) / max((h - 1) / 2, 1)
+    xc = ((np.arange(gw) + 0.5) * w / gw - 0.5 - (w - 1) / 2) / max((w - 1) / 2, 1)
+    yy, xx = np.meshgrid(yc, xc, indexing="ij")
+    basis = np.stack([(xx ** i * yy ** j).ravel() for i in range(deg + 1) for j in range(deg + 1 - i)], -1)
+    basis.setflags(write=False)
+    return basis
+
+
 def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
     """Smooth illumination (H, W) float32: a polynomial fitted to a block-averaged image with
     outlier rejection (robots and rods are the outliers). None when no fit is possible."""
@@ -155,20 +183,15 @@ def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
     b = cfg.background_block_px
     gh, gw = max(h // b, 1), max(w // b, 1)
     low = cv2.resize(img, (gw, gh), interpolation=cv2.INTER_AREA).astype(np.float64).ravel()
-    # block centres in normalised coordinates [-1, 1]
-    yc = ((np.arange(gh) + 0.5) * h / gh - 0.5 - (h - 1) / 2) / max((h - 1) / 2, 1)
-    xc = ((np.arange(gw) + 0.5) * w / gw - 0.5 - (w - 1) / 2) / max((w - 1) / 2, 1)
     deg = cfg.background_degree if gh * gw >= 3 * (cfg.background_degree + 1) ** 2 else 0
-    terms = [(i, j) for i in range(deg + 1) for j in range(deg + 1 - i)]
-    yy, xx = np.meshgrid(yc, xc, indexing="ij")
-    basis = np.stack([(xx ** i * yy ** j).ravel() for i, j in terms], -1)
+    basis = _poly_basis(h, w, gh, gw, deg)
     keep = np.ones(len(low), bool)
     coef = None
     for _ in range(4):
-        if keep.sum() < len(terms) + 2:
+        if keep.sum() < basis.shape[1] + 2:
             break
         bk = basis[keep]
-        coef = np.linalg.solve(bk.T @ bk + 1e-9 * np.eye(len(terms)), bk.T @ low[keep])
+        coef = np.linalg.solve(bk.T @ bk + 1e-9 * np.eye(basis.shape[1]), bk.T @ low[keep])
         res = low - basis @ coef
         mad = np.median(np.abs(res[keep])) * 1.4826 + 1e-9 * abs(np.median(low))
         keep = np.abs(res) < 3.0 * mad
@@ -276,10 +299,23 @@ class _RobotFinder:
 
     def __init__(self, dev: np.ndarray, r_px: float, cfg: TrackingConfig):
         self.dev, self.r, self.cfg = dev, r_px, cfg
-        self.gx = cv2.Sobel(dev, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-        self.gy = cv2.Sobel(dev, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        self._grad = None
         self.pad = int(math.ceil(r_px + 2))
         self.full_votes = 2 * math.pi * r_px * _EDGE_WIDTH_PX
+
+    @property
+    def gx(self) -> np.ndarray:
+        return self._gradients()[0]
+
+    @property
+    def gy(self) -> np.ndarray:
+        return self._gradients()[1]
+
+    def _gradients(self):
+        if self._grad is None:  # only the radial-symmetry steps need them
+            self._grad = (cv2.Sobel(self.dev, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
+                          cv2.Sobel(self.dev, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
+        return self._grad
 
     def _noise(self) -> float:
         d = self.dev[::16, :]
@@ -324,31 +360,150 @@ class _RobotFinder:
         cand = np.stack([2.0 * (xs + cx / sw) + 0.5, 2.0 * (ys + cy / sw) + 0.5], -1)
         return cand
 
-    def _patch(self, arr: np.ndarray, cint: np.ndarray) -> np.ndarray:
+    def candidates_mf(self, img: np.ndarray) -> np.ndarray:
+        """(C, 2) x_px, y_px of peaks of a steerable matched filter on the half-resolution
+        frame: the generic robot's rotation average plus its first angular harmonic, so the
+        best-orienting score costs three correlations."""
+        h, w = img.shape
+        half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        k0, kc, ks, ideal = _steerable_kernels(0.5 * self.r)
+        c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
+        cc = cv2.filter2D(half, -1, kc, borderType=cv2.BORDER_REPLICATE)
+        cs = cv2.filter2D(half, -1, ks, borderType=cv2.BORDER_REPLICATE)
+        score = (c0 + cv2.magnitude(cc, cs)) * np.float32(1.0 / ideal)
+        peak = cv2.dilate(score, np.ones((3, 3), np.uint8))
+        ys, xs = np.nonzero((score >= peak) & (score >= self.cfg.min_score))
+        hh, ww = score.shape
+        ym, yp = np.clip(ys - 1, 0, hh - 1), np.clip(ys + 1, 0, hh - 1)
+        xm, xp = np.clip(xs - 1, 0, ww - 1), np.clip(xs + 1, 0, ww - 1)
+        s0 = score[ys, xs]
+        # parabolic sub-cell peak
+        dx = 0.5 * (score[ys, xm] - score[ys, xp]) / np.minimum(score[ys, xm] - 2 * s0 + score[ys, xp], -1e-9)
+        dy = 0.5 * (score[ym, xs] - score[yp, xs]) / np.minimum(score[ym, xs] - 2 * s0 + score[yp, xs], -1e-9)
+        self.peak_votes = s0
+        return np.stack([2.0 * (xs + np.clip(dx, -1, 1)) + 0.5, 2.0 * (ys + np.clip(dy, -1, 1)) + 0.5], -1)
+
+    def _patch(self, arr: np.ndarray, cint: np.ndarray, grow: int = 0) -> np.ndarray:
         h, w = arr.shape
-        off = np.arange(-self.pad, self.pad + 1)
+        off = np.arange(-self.pad - grow, self.pad + grow + 1)
         rows = np.clip(cint[:, 1, None, None] + off[None, :, None], 0, h - 1)
         cols = np.clip(cint[:, 0, None, None] + off[None, None, :], 0, w - 1)
         return arr[rows, cols]
 
     def find(self) -> tuple[np.ndarray, np.ndarray]:
         """-> (K, 3) x_px, y_px, heading angle in the image (rad); (K,) quality."""
-        cand = self.candidates()
+        cfg, r = self.cfg, self.r
+        cand = self.candidates_mf(self.dev) if cfg.candidates == "template" else self.candidates()
         if len(cand) == 0:
             return np.zeros((0, 3)), np.zeros(0)
-        cfg, r = self.cfg, self.r
-        votes = self.peak_votes / self.full_votes
+        votes = self._support()
+        cap_angle = self._cap_guess(self.dev, cand)
+        # a template of this frame's robots from the isolated ones (their radial-symmetry
+        # centres are unbiased); then every candidate, crowded or not, is fitted with it
+        fitter = _TemplateFit(self.dev, r, self.pad)
+        lone = np.flatnonzero(_isolated(cand, 2.2 * r) & (votes >= 1.0))
+        if len(lone) >= _MIN_LEARN:
+            c_lone, cap_lone, contrast = self._radial(cand[lone])
+            good = contrast >= 2 * cfg.min_cap_contrast
+            if good.sum() >= _MIN_LEARN:
+                fitter.learn(c_lone[good], cap_lone[good])
+        c_fit, cap_fit, amp, ncc = fitter.fit(cand, cap_angle, iterations=2)
+        hopeful = ncc >= cfg.min_match - 0.25  # two steps tell most non-robots apart: drop them early
+        cand, votes = cand[hopeful], votes[hopeful]
+        c_fit, cap_fit, amp, ncc = fitter.fit(c_fit[hopeful], cap_fit[hopeful], iterations=2)
+        ok, quality = self._accept(c_fit, cap_fit, amp, ncc, cand, votes)
+        c_fit, cap_fit, amp, quality = c_fit[ok], cap_fit[ok], amp[ok], quality[ok]
+        keep = _suppress_duplicates(c_fit, quality, 0.8 * r)
+        c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
+        residual = self.dev.copy() if cfg.deblend_passes else None
+        if residual is not None:
+            fitter.subtract(residual, c_fit, cap_fit, amp)
+        for _ in range(cfg.deblend_passes):
+            # explain away what is found; robots hidden in crowds stand out in the residual
+            crowded = ~_isolated(c_fit, 2.2 * r)
+            if not crowded.any():
+                break  # only crowds hide robots
+            new = self._candidates_near(residual, c_fit[crowded])
+            if len(new):
+                far = np.ones(len(new), bool)
+                if len(c_fit):
+                    far = cKDTree(c_fit).query(new, k=1)[0] > 0.8 * r
+                new, votes_new = new[far], self._support()[far]
+            if len(new) == 0:
+                break
+            fit_new = _TemplateFit(residual, r, self.pad, fitter.template)
+            n_c, n_cap, n_amp, n_ncc = fit_new.fit(new, self._cap_guess(residual, new))
+            n_ok, n_q = self._accept(n_c, n_cap, n_amp, n_ncc, new, votes_new)
+            if not n_ok.any():
+                break
+            n_c, n_cap, n_amp, n_q = n_c[n_ok], n_cap[n_ok], n_amp[n_ok], n_q[n_ok]
+            fitter.subtract(residual, n_c, n_cap, n_amp)
+            c_fit = np.concatenate([c_fit, n_c])
+            cap_fit = np.concatenate([cap_fit, n_cap])
+            amp = np.concatenate([amp, n_amp])
+            quality = np.concatenate([quality, n_q])
+            # refit the crowded robots on the frame minus their neighbours' fitted templates
+            crowded = np.flatnonzero(~_isolated(c_fit, 2.2 * r))
+            if len(crowded):
+                out = fitter.fit_deblended(residual, c_fit[crowded], cap_fit[crowded], amp[crowded])
+                fitter.subtract(residual, c_fit[crowded], cap_fit[crowded], amp[crowded], sign=-1.0)
+                c_fit[crowded], cap_fit[crowded], amp[crowded] = out[0], out[1], out[2]
+                fitter.subtract(residual, c_fit[crowded], cap_fit[crowded], amp[crowded])
+            keep = _suppress_duplicates(c_fit, quality, 0.8 * r)
+            if len(keep) < len(c_fit):
+                gone = np.setdiff1d(np.arange(len(c_fit)), keep)
+                fitter.subtract(residual, c_fit[gone], cap_fit[gone], amp[gone], sign=-1.0)
+                c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
+        heading = cap_fit + math.pi if cfg.cap_trails else cap_fit
+        heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
+        return np.stack([c_fit[:, 0], c_fit[:, 1], heading], -1), quality
+
+    def _candidates_near(self, img: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """Matched-filter candidates inside the bounding box of xy (padded), in frame px."""
+        h, w = img.shape
+        m = int(4 * self.r)
+        x0, y0 = max(int(xy[:, 0].min()) - m, 0) & ~1, max(int(xy[:, 1].min()) - m, 0) & ~1
+        x1, y1 = min(int(xy[:, 0].max()) + m, w), min(int(xy[:, 1].max()) + m, h)
+        if x1 - x0 < 4 * self.r or y1 - y0 < 4 * self.r:
+            self.peak_votes = np.zeros(0)
+            return np.zeros((0, 2))
+        return self.candidates_mf(img[y0:y1, x0:x1]) + [x0, y0]
+
+    def _support(self) -> np.ndarray:
+        """The last candidates' peak strength, 1 = a clear robot."""
+        if self.cfg.candidates == "votes":
+            return self.peak_votes / self.full_votes / (2.0 * self.cfg.min_votes)
+        return self.peak_votes / (2.0 * self.cfg.min_score)
+
+    def _cap_guess(self, img: np.ndarray, c: np.ndarray) -> np.ndarray:
+        cint = np.rint(c).astype(np.int64)
+        off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
+        dv = self._patch(img, cint)
+        px = off[None, None, :] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]
+        py = off[None, :, None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
+        mx, my, _ = _cap_moment(dv, px, py, self.r)
+        return np.arctan2(my, mx)
+
+    def _radial(self, cand: np.ndarray):
+        """Radial-symmetry centres (unbiased for isolated robots), cap angles and contrasts."""
+        r = self.r
         c = cand.astype(np.float64)
         off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
         for _ in range(2):  # re-centre the patches once the centre has moved by a pixel
             cint = np.rint(c).astype(np.int64)
-            gx, gy, dv = (self._patch(a, cint) for a in (self.gx, self.gy, self.dev))
+            big = self._patch(self.dev, cint, grow=1)
+            dv = big[:, 1:-1, 1:-1]
+            # 3 x 3 Sobel on the patches (only these few need gradients)
+            dxs = big[:, :, 2:] - big[:, :, :-2]
+            dys = big[:, 2:, :] - big[:, :-2, :]
+            gx = (dxs[:, :-2, :] + 2 * dxs[:, 1:-1, :] + dxs[:, 2:, :]) * np.float32(0.125)
+            gy = (dys[:, :, :-2] + 2 * dys[:, :, 1:-1] + dys[:, :, 2:]) * np.float32(0.125)
             px = off[None, None, :] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]  # pixel - centre
             py = off[None, :, None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
             cap_x, cap_y, _ = _cap_moment(dv, px, py, r)
-            for _ in range(cfg.refine_iterations):
+            for _ in range(self.cfg.refine_iterations):
                 shift = _radial_centre(gx, gy, px, py, r, cap_x, cap_y)
-                # stay within reach of the vote peak: in crowds the lines can lead astray
+                # stay within reach of the candidate: in crowds the lines can lead astray
                 total = c + shift - cand
                 norm = np.hypot(total[:, 0], total[:, 1])
                 total *= np.minimum(1.0, _MAX_REFINE_PX / np.maximum(norm, 1e-12))[:, None]
@@ -356,28 +511,210 @@ class _RobotFinder:
                 c += shift
                 px -= shift[:, 0, None, None].astype(np.float32)
                 py -= shift[:, 1, None, None].astype(np.float32)
+        mx, my, _ = _cap_moment(dv, px, py, r)
+        contrast = np.hypot(mx, my) / (2.0 * (r - 1.0) / (3.0 * math.pi))
+        return c, np.arctan2(my, mx), contrast
+
+    def _accept(self, c_fit, cap_fit, amp, ncc, cand, support):
+        """Which fitted candidates are robots, and their quality in [0, 1]."""
+        cfg, r = self.cfg, self.r
         h, w = self.dev.shape
-        inside = (c[:, 0] >= -0.5) & (c[:, 0] <= w - 0.5) & (c[:, 1] >= -0.5) & (c[:, 1] <= h - 0.5)
-        moved = np.hypot(*(c - cand).T) < r  # a candidate that ran off belongs to no robot
-        mx, my, disc = _cap_moment(dv, px, py, r)
-        dark = -dv
+        inside = ((c_fit[:, 0] >= -0.5) & (c_fit[:, 0] <= w - 0.5) & (c_fit[:, 1] >= -0.5)
+                  & (c_fit[:, 1] <= h - 0.5))
+        moved = np.hypot(*(c_fit - cand).T) < r  # a candidate that ran off belongs to no robot
+        cint = np.rint(c_fit).astype(np.int64)
+        off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
+        dv = self._patch(self.dev, cint)
+        px = off[None, None, :] + (cint[:, 0] - c_fit[:, 0]).astype(np.float32)[:, None, None]
+        py = off[None, :, None] + (cint[:, 1] - c_fit[:, 1]).astype(np.float32)[:, None, None]
+        mx, my, _ = _cap_moment(dv, px, py, r)
         # first moment of a half-disc split: (contrast / 2) * 4 (r - 1) / (3 pi)
         contrast = np.hypot(mx, my) / (2.0 * (r - 1.0) / (3.0 * math.pi))
-        cap_angle = np.arctan2(my, mx)
-        ux, uy = np.cos(cap_angle)[:, None, None], np.sin(cap_angle)[:, None, None]
+        ux, uy = np.cos(cap_fit)[:, None, None], np.sin(cap_fit)[:, None, None]
         # the uncapped half's brightness, inside the refraction ring and off the terminator
         core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
         body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
-        self.contrast, self.body = contrast, body  # kept for diagnostics
-        ok = inside & moved & (contrast >= cfg.min_cap_contrast) & (body >= cfg.min_body_contrast)
-        heading = cap_angle + math.pi if cfg.cap_trails else cap_angle
-        heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
-        quality = (np.clip(votes / (2.0 * cfg.min_votes), 0, 1)
-                   * np.clip(contrast / (2.0 * max(cfg.min_cap_contrast, 1e-9)), 0, 1))
-        out = np.stack([c[:, 0], c[:, 1], heading], -1)[ok]
-        quality = quality[ok]
-        keep = _suppress_duplicates(out[:, :2], quality, 0.8 * r)
-        return out[keep], quality[keep]
+        ok = (inside & moved & (contrast >= cfg.min_cap_contrast) & (body >= cfg.min_body_contrast)
+              & (ncc >= cfg.min_match) & (amp > 0.3) & (amp < 3.0))
+        quality = (np.clip(support, 0, 1)
+                   * np.clip(contrast / (2.0 * max(cfg.min_cap_contrast, 1e-9)), 0, 1)
+                   * np.clip((ncc - cfg.min_match) / max(1.0 - cfg.min_match, 1e-9) * 2.0, 0, 1))
+        return ok, quality
+
+
+@functools.lru_cache(maxsize=8)
+def _steerable_kernels(r: float):
+    """Correlation kernels (float32, odd size) of the generic robot of radius r px: its
+    rotation average (zero mean), its first angular harmonic (cos and sin parts), and the
+    score an ideal robot gets."""
+    pad = int(math.ceil(r + 1.5))
+    up = 4
+    k = (np.arange(-pad * up - up // 2, pad * up + up // 2 + 1) / up).astype(np.float32)
+    u, v = np.meshgrid(k, k, indexing="xy")
+    d = np.sqrt(u * u + v * v)
+    phi = np.arctan2(v, u)
+    inside = np.clip((r - d) * up + 0.5, 0, 1)
+    # generic look: dark cap half (the cap's profile ~ cos phi), brighter body, dark ring
+    t0 = inside * (-0.2 - 0.3 * np.exp(-0.5 * ((d - r + 0.45) / 0.3) ** 2))
+    t1 = inside * (-0.8 * 0.5 * np.pi / 2) * np.sin(np.minimum(d / max(r - 0.5, 1e-6), 1.0) * np.pi / 2)
+    n = 2 * pad + 1
+    small = lambda a: cv2.resize(a.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
+    k0 = small(t0)
+    k0 -= k0.mean()
+    kc, ks = small(t1 * np.cos(phi)), small(t1 * np.sin(phi))
+    ideal = float((k0 * k0).sum() + (kc * kc).sum())
+    return k0, kc, ks, ideal
+
+
+_MIN_LEARN = 8  # isolated robots needed to learn the frame's template (else a generic one)
+
+
+def _isolated(c: np.ndarray, dist: float) -> np.ndarray:
+    """(K,) bool: no other point within dist."""
+    if len(c) < 2:
+        return np.ones(len(c), bool)
+    d, _ = cKDTree(c).query(c, k=2)
+    return d[:, 1] > dist
+
+
+class _TemplateFit:
+    """Gauss-Newton fit of a robot template (in the robot's frame: cap along +u) to every
+    candidate at once: centre, cap angle, contrast and offset; robust to neighbours' pixels."""
+
+    def __init__(self, dev: np.ndarray, r: float, pad: int, template: np.ndarray | None = None):
+        self.dev, self.r, self.pad = dev, r, pad
+        k = np.arange(-pad, pad + 1, dtype=np.float32)
+        self.u, self.v = np.meshgrid(k, k, indexing="xy")  # (P, P): u along columns
+        d = np.sqrt(self.u ** 2 + self.v ** 2)
+        self.window = np.clip(r + 1.0 - d, 0.0, 1.0)
+        self.template = self._generic() if template is None else template
+        self.base: np.ndarray | None = None  # when set: fit on base + own template (deblended)
+
+    def _generic(self) -> np.ndarray:
+        """A blurred disc: dark cap (+u half), slightly bright body, dark refraction ring."""
+        up = 4
+        k = (np.arange(-self.pad * up - up // 2, self.pad * up + up // 2 + 1) / up).astype(np.float32)
+        u, v = np.meshgrid(k, k, indexing="xy")
+        d = np.sqrt(u * u + v * v)
+        inside = np.clip((self.r - d) * up + 0.5, 0, 1)
+        cap = np.clip(0.5 + u * up, 0, 1)
+        t = inside * (-0.6 * cap + 0.2 * (1 - cap) - 0.3 * np.exp(-0.5 * ((d - self.r + 0.9) / 0.6) ** 2))
+        t = cv2.GaussianBlur(t, (0, 0), 1.0 * up)
+        n = 2 * self.pad + 1
+        return cv2.resize(t, (n, n), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+    def _sample(self, c: np.ndarray, angle: np.ndarray) -> np.ndarray:
+        ca = np.cos(angle).astype(np.float32)[:, None, None]
+        sa = np.sin(angle).astype(np.float32)[:, None, None]
+        cf = c.astype(np.float32)
+        mx = cf[:, 0, None, None] + self.u * ca - self.v * sa
+        my = cf[:, 1, None, None] + self.u * sa + self.v * ca
+        k, p = len(c), self.u.shape[0]
+        out = cv2.remap(self.dev, mx.reshape(k, p * p), my.reshape(k, p * p), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(k, p, p)
+
+    def _own_at(self, c, angle, c0, a0, own) -> np.ndarray:
+        """The robot's removed template (placed at c0, a0) as seen from the grid at c, angle."""
+        ca, sa = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
+        x = c[:, 0, None, None] + self.u * ca - self.v * sa - c0[:, 0, None, None]
+        y = c[:, 1, None, None] + self.u * sa + self.v * ca - c0[:, 1, None, None]
+        cb, sb = np.cos(a0)[:, None, None], np.sin(a0)[:, None, None]
+        tu = (x * cb + y * sb + self.pad).astype(np.float32)
+        tv = (-x * sb + y * cb + self.pad).astype(np.float32)
+        k, p = len(c), self.u.shape[0]
+        t = cv2.remap(self.template, tu.reshape(k, p * p), tv.reshape(k, p * p), cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).reshape(k, p, p)
+        # the rendered sprite was cut by the window around its rounded centre: close enough here
+        return t * own[:, None, None].astype(np.float32)
+
+    def learn(self, c: np.ndarray, angle: np.ndarray) -> None:
+        self.template = self._sample(c, angle).mean(axis=0)
+
+    def subtract(self, img: np.ndarray, c: np.ndarray, angle: np.ndarray, amp: np.ndarray,
+                 sign: float = 1.0) -> None:
+        """img -= sign * amp * template of every robot, rotated and placed (in place)."""
+        k, p = len(c), self.u.shape[0]
+        if k == 0:
+            return
+        cint = np.rint(c).astype(np.int64)
+        dx = self.u[None] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]  # pixel - centre
+        dy = self.v[None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
+        ca = np.cos(angle).astype(np.float32)[:, None, None]
+        sa = np.sin(angle).astype(np.float32)[:, None, None]
+        tu = dx * ca + dy * sa + self.pad  # template column
+        tv = -dx * sa + dy * ca + self.pad
+        sprites = cv2.remap(self.template, tu.reshape(k, p * p), tv.reshape(k, p * p), cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).reshape(k, p, p)
+        sprites *= ((sign * amp).astype(np.float32)[:, None, None] * self.window[None])
+        h, w = img.shape
+        for i in range(k):  # over robots, a whole-patch operation each
+            x0, y0 = int(cint[i, 0]) - self.pad, int(cint[i, 1]) - self.pad
+            ax, ay, bx, by = max(x0, 0), max(y0, 0), min(x0 + p, w), min(y0 + p, h)
+            if ax < bx and ay < by:
+                img[ay:by, ax:bx] -= sprites[i, ay - y0:by - y0, ax - x0:bx - x0]
+
+    def fit_deblended(self, residual, c, angle, amp, iterations: int = 2):
+        """Refit robots on ``residual`` (the frame minus every robot's fitted template, theirs
+        included): each one's own template is put back while it is fitted."""
+        saved = self.dev
+        self.dev = residual
+        self._own = amp
+        try:
+            return self.fit(c, angle, iterations, add_own=True)
+        finally:
+            self.dev = saved
+
+    def fit(self, c: np.ndarray, angle: np.ndarray, iterations: int = 4, add_own: bool = False):
+        """-> centres (K, 2) px, cap angles (K,), contrast relative to the template (K,),
+        normalised correlation with the template inside the disc (K,)."""
+        t = self.template
+        tv, tu = np.gradient(t)
+        rot = self.v * tu - self.u * tv  # d T / d theta for a rotation of the sample grid
+        # Jacobian columns per pixel: [T, 1, -amp T_u, -amp T_v, amp dT/dtheta]; the amp factors
+        # are pulled out so that the normal equations of all robots are two matrix products
+        j = np.stack([t, np.ones_like(t), -tu, -tv, rot], -1).reshape(-1, 5).astype(np.float32)  # (P2, 5)
+        jj = (j[:, :, None] * j[:, None, :]).reshape(len(j), 25)  # (P2, 25)
+        c = c.astype(np.float64).copy()
+        angle = angle.astype(np.float64).copy()
+        k = len(c)
+        amp = np.ones(k)
+        robust = np.ones((k, t.size), np.float32)
+        win = self.window.reshape(-1).astype(np.float32)
+        tf = t.reshape(-1).astype(np.float32)
+        own = self._own.copy() if add_own else None
+        c0, a0 = c.copy(), angle.copy()
+        for it in range(iterations):
+            s = self._sample(c, angle)
+            if own is not None:  # the robot's own template was taken out with the others: put it back
+                s = s + self._own_at(c, angle, c0, a0, own)
+            sf = s.reshape(k, -1)
+            w = win[None, :] * robust
+            d = np.stack([np.ones(k), np.ones(k), amp, amp, amp], -1)  # (K, 5)
+            a_mat = (w @ jj).astype(np.float64).reshape(k, 5, 5) * d[:, :, None] * d[:, None, :] + 1e-9 * np.eye(5)
+            rhs = ((w * sf) @ j).astype(np.float64) * d
+            sol = np.linalg.solve(a_mat, rhs[..., None])[..., 0]
+            amp, off = sol[:, 0], sol[:, 1]
+            du = np.clip(sol[:, 2], -1.5, 1.5)
+            dv_ = np.clip(sol[:, 3], -1.5, 1.5)
+            dth = np.clip(sol[:, 4], -0.4, 0.4)
+            ca, sa = np.cos(angle), np.sin(angle)
+            c[:, 0] += du * ca - dv_ * sa
+            c[:, 1] += du * sa + dv_ * ca
+            angle += dth
+            res = sf - (amp.astype(np.float32)[:, None] * tf[None, :] + off.astype(np.float32)[:, None])
+            scale = 1.25 * (np.abs(res) @ win) / win.sum() + np.float32(1e-6)  # ~ the residual's sigma
+            res *= (0.5 / scale)[:, None]
+            robust = 1.0 / (1.0 + res * res)
+        s = self._sample(c, angle)
+        if own is not None:
+            s = s + self._own_at(c, angle, c0, a0, own)
+        m = self.window > 0.5
+        sv, tv_ = s[:, m], t[m]
+        sv = sv - sv.mean(axis=1, keepdims=True)
+        tv_ = tv_ - tv_.mean()
+        ncc = (sv @ tv_) / np.maximum(np.sqrt((sv * sv).sum(axis=1) * (tv_ @ tv_)), 1e-12)
+        return c, angle, amp, ncc
 
 
 def _cap_moment(dv, px, py, r):
@@ -426,16 +763,18 @@ def _suppress_duplicates(xy: np.ndarray, quality: np.ndarray, min_dist: float) -
     """Indices to keep: the best of any group of centres closer than min_dist."""
     if len(xy) < 2:
         return np.arange(len(xy))
-    order = np.argsort(-quality, kind="stable")
-    d2 = ((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1)
-    close = d2 < min_dist * min_dist
-    keep = np.zeros(len(xy), bool)
-    gone = np.zeros(len(xy), bool)
-    for i in order:  # over detections, not pixels
-        if not gone[i]:
-            keep[i] = True
-            gone |= close[i]
-    return np.sort(np.flatnonzero(keep))
+    pairs = cKDTree(xy).query_pairs(min_dist, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.arange(len(xy))
+    rank = np.empty(len(xy), np.int64)
+    rank[np.argsort(-quality, kind="stable")] = np.arange(len(xy))
+    keep = np.ones(len(xy), bool)
+    # visit the close pairs from the best detection down: the better one wins
+    order = np.argsort(np.minimum(rank[pairs[:, 0]], rank[pairs[:, 1]]), kind="stable")
+    for i, j in pairs[order]:  # over close pairs only, few
+        if keep[i] and keep[j]:
+            keep[j if rank[i] < rank[j] else i] = False
+    return np.flatnonzero(keep)
 
 
 def _off_rods(c_px, rods_px, r_px, cfg: TrackingConfig, cal: Calibration) -> np.ndarray:
