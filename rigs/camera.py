@@ -141,7 +141,7 @@ class MicroscopeCamera:
     """
 
     _POOL_FRAMES = 4  # noise pool size, in frames
-    _REFRESH = 8  # one 1/_REFRESH of the pool is redrawn per frame
+    _REFRESH = 32  # one 1/_REFRESH of the pool is redrawn per frame
 
     def __init__(self, calibration: Calibration, shape_px=(1024, 1024), config: CameraConfig | None = None,
                  seed: int = 0):
@@ -166,7 +166,8 @@ class MicroscopeCamera:
         self._appearance = np.zeros((0, 3))  # per robot index: size factor, cap and body factors
         self._full = 255.0 if config.dtype == "uint8" else 65535.0
         self._gain = config.background_level * self._full / config.background_e  # counts per e-
-        self._signal_e = (config.background_e * self._illumination()).astype(np.float32)
+        self._signal_counts = (config.background_e * self._gain * self._illumination()).astype(np.float32)
+        self._read_var = np.full(self.shape_px, (self._gain * config.read_noise_e) ** 2, np.float32)
         self._static_od = self._dust() if config.dust else None
         sigma = config.defocus_sigma_um / s
         self._ksize = 2 * int(math.ceil(2.5 * sigma)) + 1 if sigma > 0 else 0
@@ -335,8 +336,10 @@ class MicroscopeCamera:
         return od
 
     def _noise(self) -> np.ndarray:
-        """(H, W) standard normal noise: a fresh window of a pool of i.i.d. draws, one eighth of
-        which is redrawn every frame (pixels within a frame are independent)."""
+        """(H, W) standard normal noise: a window at a random offset into a pool of i.i.d. draws
+        (four frames' worth), 1/32 of which is redrawn every frame. Pixels within a frame are
+        independent; drawing a whole frame's normals each time would cost more than the rest
+        of the rendering."""
         n = self.shape_px[0] * self.shape_px[1]
         chunk = len(self._pool) // self._REFRESH
         a = self._refresh_at * chunk
@@ -346,15 +349,16 @@ class MicroscopeCamera:
         return self._pool[start:start + n].reshape(self.shape_px)
 
     def _expose(self, od: np.ndarray) -> np.ndarray:
-        t = cv2.exp(-od)
+        np.negative(od, out=od)
+        t = cv2.exp(od)
         if self._ksize:
             t = cv2.GaussianBlur(t, (self._ksize, self._ksize), self._sigma_px)
-        e = cv2.multiply(t, self._signal_e)
-        sigma = cv2.sqrt(e + np.float32(self.config.read_noise_e ** 2))
-        e += sigma * self._noise()
-        counts = e * np.float32(self._gain)
+        counts = cv2.multiply(t, self._signal_counts)  # mean counts
+        # shot + read noise in counts: var = gain * counts + (gain * read)^2
+        sigma = cv2.sqrt(cv2.scaleAdd(counts, np.float32(self._gain), self._read_var))
+        counts = cv2.scaleAdd(cv2.multiply(sigma, self._noise()), 1.0, counts)
         if self.config.dtype == "uint8":
-            return cv2.convertScaleAbs(np.maximum(counts, 0.0, out=counts))  # rounds, saturates at 255
+            return cv2.convertScaleAbs(cv2.max(counts, 0.0))  # rounds, saturates at 255
         np.clip(counts + 0.5, 0.0, self._full, out=counts)
         return counts.astype(np.uint16)
 
@@ -363,14 +367,14 @@ def _blit(target: np.ndarray, sprites: np.ndarray, origin: np.ndarray, combine=N
     """Add (or combine) sprites (n, P, P) into target at integer origins (n, 2) x, y; clipped."""
     h, w = target.shape
     p = sprites.shape[-1]
-    for k in range(len(sprites)):  # a loop over objects, each a whole-patch operation
-        x0, y0 = int(origin[k, 0]), int(origin[k, 1])
-        ax, ay = max(x0, 0), max(y0, 0)
-        bx, by = min(x0 + p, w), min(y0 + p, h)
-        if ax >= bx or ay >= by:
-            continue
-        patch = sprites[k, ay - y0:by - y0, ax - x0:bx - x0]
+    x0, y0 = origin[:, 0], origin[:, 1]
+    ax, ay = np.maximum(x0, 0), np.maximum(y0, 0)
+    bx, by = np.minimum(x0 + p, w), np.minimum(y0 + p, h)
+    rows = np.stack([ax, ay, bx, by, ax - x0, ay - y0, bx - x0, by - y0], -1)
+    rows = rows[(ax < bx) & (ay < by)].tolist()
+    index = np.flatnonzero((ax < bx) & (ay < by)).tolist()
+    for k, (a, b, c, d, sa, sb, sc, sd) in zip(index, rows):  # over objects, a whole patch each
         if combine is None:
-            target[ay:by, ax:bx] += patch
+            target[b:d, a:c] += sprites[k, sb:sd, sa:sc]
         else:
-            combine(target[ay:by, ax:bx], patch, out=target[ay:by, ax:bx])
+            combine(target[b:d, a:c], sprites[k, sb:sd, sa:sc], out=target[b:d, a:c])
