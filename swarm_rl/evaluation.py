@@ -59,7 +59,10 @@ def evaluate(
     """Run ``episodes`` episodes of at most ``max_steps`` actions each on the batched ``env``.
 
     Actions are sampled from the policy, as the authors did in evaluation, unless
-    ``deterministic``. Each episode reports the means over its steps of ``STEP_METRICS``, its
+    ``deterministic``. Each episode reports the means over its steps of ``STEP_METRICS``,
+    ``robots`` (present) and ``action_changed`` (share of them whose applied action is not the
+    policy's), ``net_omega`` (|net signed rod rotation| per action: a consistent rotation
+    counts, back-and-forth jitter does not), its
     ``length``, ``return`` (sum of the mean robot reward) and, where the env writes ``"success"``,
     ``success`` (0/1) and ``time_to_success`` (NaN if it failed).
     """
@@ -87,6 +90,8 @@ def _one_round(policy, env, max_steps, want, frames, render_frames, render_strid
     length = torch.zeros(B, dtype=torch.int64)
     success = torch.zeros(B, dtype=torch.bool)
     has_success = False
+    net = torch.zeros(B, dtype=torch.float64)
+    has_rods = False
     for t in range(max_steps):
         td = policy(td)
         trans, td = env.step_and_maybe_reset(td)
@@ -96,6 +101,14 @@ def _one_round(policy, env, max_steps, want, frames, render_frames, render_strid
             if name in metrics:
                 sums.setdefault(name, torch.zeros(B, dtype=torch.float64))
                 sums[name] += torch.where(active, metrics[name], 0.0)
+        rods0, rods1 = trans.get(K.RODS, None), trans.get(("next", *K.RODS), None)
+        if rods0 is not None and rods1 is not None:  # signed rotation, for the net rate
+            dphi = torch.remainder(rods1[..., 2] - rods0[..., 2] + math.pi / 2, math.pi) - math.pi / 2
+            net += torch.where(active, dphi.double().mean(-1), 0.0)
+            has_rods = True
+        for name, value in _action_metrics(trans).items():
+            sums.setdefault(name, torch.zeros(B, dtype=torch.float64))
+            sums[name] += torch.where(active, value, 0.0)
         if "reward" in metrics:
             ret += torch.where(active, metrics["reward"], 0.0)
         length += active.long()
@@ -117,11 +130,31 @@ def _one_round(policy, env, max_steps, want, frames, render_frames, render_strid
     for b in range(want):
         ep = {name: float(s[b] / max(int(length[b]), 1)) for name, s in sums.items()}
         ep["length"] = float(length[b])
+        if has_rods:
+            ep["net_omega"] = abs(float(net[b])) / max(int(length[b]), 1)
         ep["return"] = float(ret[b])
         if has_success:
             ep["success"] = float(success[b])
             ep["time_to_success"] = float(length[b]) if success[b] else float("nan")
         out.append(ep)
+    return out
+
+
+def _action_metrics(trans: TensorDictBase) -> dict[str, torch.Tensor]:
+    """``robots``: robots present; ``action_changed``: share of them whose applied action
+    differs from the policy's (malfunctions, the arena override); each [B]."""
+    present = trans.get(("next", K.AGENTS, K.PRESENT), None)
+    applied = trans.get(("next", K.AGENTS, K.APPLIED_ACTION), None)
+    chosen = trans.get((K.AGENTS, K.ACTION), None)
+    out = {}
+    if present is not None:
+        out["robots"] = present.sum(-1).double()
+    if applied is not None and chosen is not None:
+        changed = (applied != chosen).double()
+        if present is not None:
+            out["action_changed"] = (changed * present).sum(-1) / present.sum(-1).clamp_min(1)
+        else:
+            out["action_changed"] = changed.mean(-1)
     return out
 
 

@@ -1,0 +1,144 @@
+"""Obstacles (paper Fig. S14): rotation and transport trained with obstacles that the robots
+perceive (an extra block of cones), evaluated, with a video of one episode each.
+
+    python recipes/obstacles.py quick                          # smoke test
+    python recipes/obstacles.py paper                          # both tasks, 3 seeds each
+    python recipes/obstacles.py paper --transport-layout target_inside_tube --ray-address auto
+
+Writes one run directory per training (with video.mp4), runs.csv, obstacles.csv (per task: eval
+|omega| or success rate, mean and std over seeds), learning_curves.png (``plots`` extra) and tb/
+into the study directory. Wiring only: ``swarm_rl.studies``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from swarm_rl.sweep import SweepConfig
+from swarm_rl.training import PPOConfig, TrainConfig
+
+Layout = Literal["random", "wall", "wall_close", "target_inside_tube", "target_across_tube"]
+
+
+@dataclass(frozen=True)
+class ObstaclesConfig:
+    """Rotation and transport with obstacles."""
+
+    tasks: tuple[Literal["rotation", "transport"], ...] = ("rotation", "transport")
+    """Tasks to train."""
+    rotation_layout: Layout = "wall_close"
+    """Obstacles of the rotation task (the authors' rotation_with_obstacles: a wall 40 um left
+    of the rod, the robots starting behind it)."""
+    transport_layout: Layout = "random"
+    """Obstacles of the transport task (the authors' transport_with_obstacles: seven points)."""
+    obstacle_vision: bool = True
+    """Robots perceive obstacles (the paper's Fig. S14; the authors' shipped configs had it off)."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds per task."""
+    n_agents: int = 30
+    """Swarm size N."""
+    rotation_episode_length: int = 370
+    """Actions per rotation training episode."""
+    transport_episode_length: int = 1000
+    """Maximum actions per transport training episode."""
+    transport_total_steps: int | None = None
+    """Training budget of transport (env steps); None = the same as rotation's total_steps."""
+    final_eval_episodes: int = 10
+    """Evaluation episodes after training."""
+    final_eval_steps: int = 1000
+    """Actions per evaluation episode (transport: the success bound)."""
+    final_eval_envs: int = 5
+    """Envs simulated together in evaluation."""
+    video_steps: int = 400
+    """Actions of the video episode of each run (0 = no video)."""
+    study_dir: Path = Path("runs/studies/obstacles")
+    """Study directory."""
+    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
+    """Training of each run (counterfactual credit; flags without prefix; --seed: see --seeds)."""
+    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
+    """Parallel workers or Ray (flags without a prefix)."""
+
+    def __post_init__(self) -> None:
+        if not self.tasks or not self.seeds:
+            raise ValueError(f"tasks and seeds must not be empty, got {self.tasks}, {self.seeds}")
+        for name in ("n_agents", "rotation_episode_length", "transport_episode_length",
+                     "final_eval_episodes", "final_eval_steps", "final_eval_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.video_steps < 0:
+            raise ValueError(f"video_steps must be >= 0, got {self.video_steps}")
+
+
+PRESETS = {
+    "quick": ("Smoke test: 6 robots, both tasks, one seed, 80 actions each, a 10-action video.",
+              ObstaclesConfig(seeds=(0,), n_agents=6, rotation_episode_length=20,
+                              transport_episode_length=20, final_eval_episodes=2,
+                              final_eval_steps=20, final_eval_envs=2, video_steps=10,
+                              study_dir=Path("runs/studies/obstacles-quick"),
+                              train=TrainConfig(num_envs=2, steps_per_batch=10, total_steps=80,
+                                                checkpoint_every=0, histogram_every=0,
+                                                ppo=PPOConfig()))),
+    "paper": ("The study: 30 robots, rotation (100 x 370 actions) and transport (200 000 "
+              "actions) with perceived obstacles, 3 seeds each, 10 evaluation episodes.",
+              ObstaclesConfig(transport_total_steps=200_000,
+                              train=TrainConfig(num_envs=4, steps_per_batch=15, total_steps=37_000,
+                                                checkpoint_every=20, histogram_every=10,
+                                                ppo=PPOConfig()))),
+}
+
+
+def main(args: list[str] | None = None) -> list[dict]:
+    """Parse the CLI, train each task and seed, aggregate; returns the per-task rows."""
+    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="obstacles.py")
+    from swarm_rl import studies
+    from swarm_rl.envs import make_env
+    from swarm_rl.sweep import RunSpec, run_study, write_rows
+
+    def spec(task: str, seed: int) -> RunSpec:
+        layout = cfg.rotation_layout if task == "rotation" else cfg.transport_layout
+        length = cfg.rotation_episode_length if task == "rotation" else cfg.transport_episode_length
+        train = replace(cfg.train, progress=False)
+        if task == "transport":  # the transport recipe's discount and budget
+            train = replace(train, ppo=replace(train.ppo, gamma=0.995), key_metric="performance",
+                            total_steps=cfg.transport_total_steps or train.total_steps)
+        return RunSpec(f"{task}-{layout}-seed{seed}", studies.train_run, dict(
+            task=task, make_env=make_env, train=train, seed=seed, n_agents=cfg.n_agents,
+            env_options={"max_steps": length, "obstacles": layout,
+                         "obstacle_vision": cfg.obstacle_vision},
+            eval_episodes=cfg.final_eval_episodes, eval_steps=cfg.final_eval_steps,
+            eval_envs=cfg.final_eval_envs, video_steps=cfg.video_steps, layout=layout))
+
+    rows = run_study([spec(t, s) for t in cfg.tasks for s in cfg.seeds], cfg.study_dir, cfg.sweep)
+    ok = [r for r in rows if r["status"] == "ok"]
+    summary = studies.group_spread(ok, "task", ["eval_abs_omega", "eval_success",
+                                                "eval_time_to_success", "eval_rod_distance", "final"])
+    for row in summary:
+        row["layout"] = cfg.rotation_layout if row["task"] == "rotation" else cfg.transport_layout
+    write_rows(summary, cfg.study_dir / "obstacles.csv")
+    series = {}
+    for task in cfg.tasks:
+        done = [r for r in ok if r["task"] == task]
+        if done:
+            metric = "abs_omega" if task == "rotation" else "performance"
+            ep, mean, std = studies.mean_curve([studies.read_curve(cfg.study_dir / r["name"] / "curve.csv",
+                                                                   metric) for r in done])
+            series[f"{task} ({metric}, {len(done)} seeds)"] = (ep, mean, std)
+            studies.log_study_scalars(cfg.study_dir, f"obstacles/{task}_{metric}", list(zip(ep, mean)))
+    png = studies.plot_lines(cfg.study_dir / "learning_curves.png", series, xlabel="training episode",
+                             ylabel="per-action performance", title="With obstacles (mean +- std)")
+    for row in summary:
+        what = (f"success {row['eval_success_mean']:.2f} +- {row['eval_success_std']:.2f}"
+                if row["task"] == "transport" else
+                f"|omega| {row['eval_abs_omega_mean']:.4g} +- {row['eval_abs_omega_std']:.2g}")
+        print(f"{row['task']} ({row['layout']}): {what} over {row['runs']} seeds")
+    print(f"{cfg.study_dir}/obstacles.csv" + (f", {png}" if png else " (no PNG: pip install "
+                                              "'swarm-rl[plots]')"))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

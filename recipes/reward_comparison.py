@@ -1,0 +1,137 @@
+"""Reward comparison (paper Fig. 4 and the reward discussion): rotation trained with
+counterfactual, team and torque rewards over seeds, the same budget for each.
+
+    python recipes/reward_comparison.py quick                 # smoke test: tiny, seconds
+    python recipes/reward_comparison.py paper                 # 3 rewards x 3 seeds x 37000 actions
+    python recipes/reward_comparison.py paper --ray-address auto   # each training a Ray task
+
+Writes into the study directory: one run directory per training (TensorBoard, checkpoint,
+history.csv, curve.csv, eval.*), runs.csv (one row per training), summary.csv (per reward: final
+|omega|, episodes to onset and to 90% of final, eval |omega|, positions along the rod, mean and
+std over seeds), curves.csv and learning_curves.png (with the ``plots`` extra), tb/ (the mean
+curves). Rerunning resumes: finished trainings are skipped. Wiring only: ``swarm_rl.studies``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from swarm_rl.sweep import SweepConfig
+from swarm_rl.training import PPOConfig, TrainConfig
+
+Reward = Literal["counterfactual", "team", "torque"]
+
+
+@dataclass(frozen=True)
+class RewardComparisonConfig:
+    """Rotation with each reward scheme and seed; learning curves of rod |omega| per episode."""
+
+    rewards: tuple[Reward, ...] = ("counterfactual", "team", "torque")
+    """Reward schemes to compare."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds per reward (the same for every reward)."""
+    n_agents: int = 30
+    """Swarm size N."""
+    episode_length: int = 370
+    """Actions per training episode (the paper: 370)."""
+    credit_substeps: int | None = None
+    """Substeps of the counterfactual re-simulation model; None = the exact physics."""
+    final_eval_episodes: int = 10
+    """Evaluation after training: episodes (the paper: 10)."""
+    final_eval_steps: int = 1000
+    """Evaluation after training: actions per episode (the paper: 1000)."""
+    final_eval_envs: int = 5
+    """Envs simulated together in evaluation and in the position profile."""
+    profile_steps: int = 200
+    """Actions of the robot-position profile along the rod after training (0 = none): shows
+    whether a strategy is the two-ended one or biased."""
+    onset_fraction: float = 0.25
+    """Onset: the first episode at which the 3-episode mean reaches this fraction of final."""
+    study_dir: Path = Path("runs/studies/reward_comparison")
+    """Study directory (one run directory per training inside)."""
+    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
+    """Training of each run (flags without a prefix; --seed is replaced by --seeds)."""
+    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
+    """Parallel workers or Ray (flags without a prefix)."""
+
+    def __post_init__(self) -> None:
+        if not self.rewards or not self.seeds:
+            raise ValueError(f"rewards and seeds must not be empty, got {self.rewards}, {self.seeds}")
+        for name in ("n_agents", "episode_length", "final_eval_episodes", "final_eval_steps",
+                     "final_eval_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.onset_fraction < 1:
+            raise ValueError(f"onset_fraction must be in (0, 1), got {self.onset_fraction}")
+
+
+PRESETS = {
+    "quick": ("Smoke test: 8 robots, 3 rewards x 1 seed, 240 actions each (about a minute).",
+              RewardComparisonConfig(seeds=(0,), n_agents=8, episode_length=20,
+                                     final_eval_episodes=2, final_eval_steps=50,
+                                     final_eval_envs=2, profile_steps=20,
+                                     study_dir=Path("runs/studies/reward_comparison-quick"),
+                                     train=TrainConfig(num_envs=2, steps_per_batch=10,
+                                                       total_steps=240, checkpoint_every=0,
+                                                       histogram_every=0, ppo=PPOConfig()))),
+    "paper": ("The study: 30 robots, 3 rewards x 3 seeds, each the default rotation preset's "
+              "100 episodes x 370 actions, evaluated on 10 x 1000 actions.",
+              RewardComparisonConfig(train=TrainConfig(num_envs=4, steps_per_batch=15,
+                                                       total_steps=37_000, checkpoint_every=20,
+                                                       histogram_every=10, ppo=PPOConfig()))),
+}
+
+
+def main(args: list[str] | None = None) -> list[dict]:
+    """Parse the CLI (a preset, then overrides), run the trainings, aggregate; returns
+    summary rows."""
+    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="reward_comparison.py")
+    from swarm_rl import studies
+    from swarm_rl.envs import make_env
+    from swarm_rl.sweep import RunSpec, run_study, write_rows
+
+    train = replace(cfg.train, progress=False)
+    specs = [RunSpec(f"{reward}-seed{seed}", studies.train_run, dict(
+        task="rotation", make_env=make_env, train=train, reward=reward, seed=seed,
+        n_agents=cfg.n_agents, env_options={"max_steps": cfg.episode_length},
+        credit_substeps=cfg.credit_substeps, eval_episodes=cfg.final_eval_episodes,
+        eval_steps=cfg.final_eval_steps, eval_envs=cfg.final_eval_envs, profile_steps=cfg.profile_steps,
+        onset_fraction=cfg.onset_fraction)) for reward in cfg.rewards for seed in cfg.seeds]
+    rows = run_study(specs, cfg.study_dir, cfg.sweep)
+    metrics = ["final", "episodes_to_onset", "episodes_to_90", "eval_abs_omega", "eval_net_omega",
+               "eval_touch_fraction", "end_fraction", "side_imbalance",
+               *[f"pos_bin{i}" for i in range(10)]]
+    summary = studies.group_spread([r for r in rows if r["status"] == "ok"], "reward", metrics)
+    write_rows(summary, cfg.study_dir / "summary.csv")
+    curves, series = [], {}
+    for reward in cfg.rewards:
+        done = [r for r in rows if r["reward"] == reward and r["status"] == "ok"]
+        if not done:
+            continue
+        ep, mean, std = studies.mean_curve([studies.read_curve(cfg.study_dir / r["name"] / "curve.csv",
+                                                               "abs_omega") for r in done])
+        series[f"{reward} ({len(done)} seeds)"] = (ep, mean, std)
+        curves += [{"reward": reward, "episode": int(e), "abs_omega_mean": m, "abs_omega_std": s,
+                    "seeds": len(done)} for e, m, s in zip(ep, mean, std)]
+        studies.log_study_scalars(cfg.study_dir, f"reward_comparison/{reward}_abs_omega",
+                                  list(zip(ep, mean)))
+    write_rows(curves, cfg.study_dir / "curves.csv")
+    png = studies.plot_lines(cfg.study_dir / "learning_curves.png", series, xlabel="training episode",
+                             ylabel="rod |omega| (rad/action)", title="Rotation: reward schemes "
+                             "(mean +- std over seeds)")
+    for row in summary:
+        print(f"{row['reward']}: final {row['final_mean']:.4g} +- {row['final_std']:.2g}, eval "
+              f"{row['eval_abs_omega_mean']:.4g} +- {row['eval_abs_omega_std']:.2g}, onset "
+              f"{row['episodes_to_onset_mean']:.3g}, 90% {row['episodes_to_90_mean']:.3g} episodes, "
+              f"end fraction {row['end_fraction_mean']:.3g} ({row['runs']} runs)")
+    print(f"{cfg.study_dir}/summary.csv" + (f", {png}" if png else " (no PNG: pip install "
+                                             "'swarm-rl[plots]')"))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

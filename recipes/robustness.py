@@ -1,0 +1,140 @@
+"""Robustness to malfunctioning robots (paper Fig. 6C): a trained rotation policy evaluated with a
+fraction p = 0, 0.1, ..., 1 of the robots acting randomly, a fresh random subset every step.
+
+    python recipes/robustness.py quick                                # smoke test, seconds
+    python recipes/robustness.py paper --run runs/rotation/counterfactual-ippo-n30-seed0
+    python recipes/robustness.py paper                                # trains the policy first
+
+Writes robustness.csv (per fraction: rod |omega| and the net rotation rate, each normalised to
+p = 0, with their spread over episodes, and the measured share of changed actions), robustness.png
+(with the ``plots`` extra; the paper's points dashed) and tb/ (``robustness/*`` against 100 p)
+into the study directory. Wiring only: ``swarm_rl.studies``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from swarm_rl.sweep import SweepConfig
+from swarm_rl.training import PPOConfig, TrainConfig
+
+PAPER = ((0.0, 0.2, 0.5, 0.7, 1.0), (1.0, 1.0, 0.3, 0.0, 0.0))
+"""The paper's normalised performance against the malfunction fraction (MODEL.md §12.5)."""
+
+
+@dataclass(frozen=True)
+class RobustnessConfig:
+    """A trained rotation policy under malfunctions."""
+
+    run: Path | None = None
+    """Run directory of a trained rotation policy; None = train one into <study dir>/policy
+    with the settings below (resumed if it exists)."""
+    fractions: tuple[float, ...] = tuple(round(0.1 * i, 1) for i in range(11))
+    """Malfunction fractions p (each in [0, 1]); results are normalised to p = 0 (or the first)."""
+    episodes: int = 10
+    """Evaluation episodes per fraction (the paper: 10)."""
+    max_steps: int = 1000
+    """Actions per evaluation episode (the paper: 1000)."""
+    eval_envs: int = 5
+    """Envs simulated together."""
+    n_agents: int | None = None
+    """Swarm size of the evaluation; None = the training size."""
+    eval_seed: int = 0
+    """Seed of the evaluation envs and of the malfunctions."""
+    study_dir: Path = Path("runs/studies/robustness")
+    """Study directory."""
+    train_n_agents: int = 30
+    """Swarm size of the policy trained when no run is given."""
+    train_episode_length: int = 370
+    """Actions per training episode of that policy."""
+    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
+    """Training of the policy when no run is given (counterfactual credit; flags without prefix)."""
+    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
+    """Where that training runs (a local worker or Ray)."""
+
+    def __post_init__(self) -> None:
+        if not self.fractions or not all(0.0 <= p <= 1.0 for p in self.fractions):
+            raise ValueError(f"fractions must be values in [0, 1], got {self.fractions}")
+        for name in ("episodes", "max_steps", "eval_envs", "train_n_agents", "train_episode_length"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+PRESETS = {
+    "quick": ("Smoke test: a tiny policy, 3 fractions, 2 short episodes each.",
+              RobustnessConfig(fractions=(0.0, 0.5, 1.0), episodes=2, max_steps=30, eval_envs=2,
+                               study_dir=Path("runs/studies/robustness-quick"), train_n_agents=8,
+                               train_episode_length=20,
+                               train=TrainConfig(num_envs=2, steps_per_batch=10, total_steps=80,
+                                                 checkpoint_every=0, histogram_every=0,
+                                                 ppo=PPOConfig()))),
+    "paper": ("The study: fractions 0 to 1 in steps of 0.1, 10 episodes of 1000 actions each, of "
+              "a policy of the default rotation preset (trained first unless --run is given).",
+              RobustnessConfig(train=TrainConfig(num_envs=4, steps_per_batch=15, total_steps=37_000,
+                                                 checkpoint_every=20, histogram_every=10,
+                                                 ppo=PPOConfig()))),
+}
+
+
+def main(args: list[str] | None = None) -> list[dict]:
+    """Parse the CLI, get the policy, sweep the fractions, write the outputs; returns the rows."""
+    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="robustness.py")
+    from torchrl.envs import TransformedEnv
+
+    from swarm_rl import load_run, studies
+    from swarm_rl.envs import make_env
+    from swarm_rl.envs.transforms import MalfunctionTransform
+    from swarm_rl.sweep import RunSpec, run_study, write_rows
+
+    run = cfg.run
+    if run is None:
+        spec = RunSpec("policy", studies.train_run, dict(
+            task="rotation", make_env=make_env, train=replace(cfg.train, progress=False),
+            n_agents=cfg.train_n_agents, env_options={"max_steps": cfg.train_episode_length},
+            eval_episodes=1, eval_steps=cfg.max_steps, eval_envs=1))
+        (row,) = run_study([spec], cfg.study_dir, replace(cfg.sweep, workers=min(cfg.sweep.workers, 1)))
+        if row["status"] != "ok":
+            raise RuntimeError(f"training the policy failed: {row['error']}")
+        run = cfg.study_dir / "policy"
+    policy, options = load_run(run, expect={"task": "rotation"})
+    options = {**options, "max_steps": cfg.max_steps}
+    options.pop("task")
+    if cfg.n_agents is not None:
+        options["n_agents"] = cfg.n_agents
+
+    def make_eval_env(p: float, seed: int):
+        env = make_env("rotation", **options, num_envs=min(cfg.eval_envs, cfg.episodes), seed=seed)
+        return TransformedEnv(env, MalfunctionTransform(p, seed=seed)) if p > 0 else env
+
+    rows = studies.malfunction_sweep(policy, make_eval_env, cfg.fractions, episodes=cfg.episodes,
+                                     max_steps=cfg.max_steps, seed=cfg.eval_seed)
+    for r in rows:
+        r["policy"] = str(run)
+    write_rows(rows, cfg.study_dir / "robustness.csv")
+    studies.log_study_scalars(cfg.study_dir, "robustness/normalised_abs_omega",
+                              [(round(100 * r["fraction"]), r["normalised"]) for r in rows])
+    studies.log_study_scalars(cfg.study_dir, "robustness/normalised_net_omega",
+                              [(round(100 * r["fraction"]), r["net_normalised"]) for r in rows])
+    x = [r["fraction"] for r in rows]
+    png = studies.plot_lines(cfg.study_dir / "robustness.png", {
+        "rod |omega| (mean +- std over episodes)": (x, [r["normalised"] for r in rows],
+                                                   [r["normalised_std"] for r in rows]),
+        "net rotation rate": (x, [r["net_normalised"] for r in rows],
+                              [r["net_normalised_std"] for r in rows])},
+        xlabel="malfunction fraction", ylabel="performance / performance at p = 0",
+        title=f"Robustness ({options['n_agents']} robots)", reference=(*PAPER, "paper Fig. 6C"))
+    for r in rows:
+        print(f"p={r['fraction']:.1f}: |omega| {r['abs_omega_mean']:.4g} -> {r['normalised']:.3f} "
+              f"+- {r['normalised_std']:.2f}, net {r['net_normalised']:.3f}, changed actions "
+              f"{r['action_changed']:.3f}")
+    print(f"{cfg.study_dir}/robustness.csv" + (f", {png}" if png else " (no PNG: pip install "
+                                                "'swarm-rl[plots]')"))
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,159 @@
+"""Scalability (paper Fig. 6D, S12): a rotation policy trained at 30 robots evaluated without
+retraining at 5 to 200 robots; optionally retrained at each size.
+
+    python recipes/scalability.py quick                               # smoke test, seconds
+    python recipes/scalability.py paper --run runs/rotation/counterfactual-ippo-n30-seed0
+    python recipes/scalability.py paper --retrain --ray-address auto  # + one training per size
+
+Writes scalability.csv (per size: rod |omega| and net rotation rate normalised to the training
+size, spread over episodes, robots present and touching the rod; with --retrain also the
+retrained policies' rows), scalability.png (``plots`` extra) and tb/ (``scalability/*`` against
+N) into the study directory. Wiring only: ``swarm_rl.studies``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from swarm_rl.sweep import SweepConfig
+from swarm_rl.training import PPOConfig, TrainConfig
+
+PAPER = ((9, 20, 35, 70), (0.5, 1.0, 1.0, 0.8))
+"""The paper's normalised performance against N (MODEL.md §12.6: trained at about 35; about half
+at 9, unchanged at 20, maximal at the training size, decreasing beyond twice it; the 0.8 at 70
+marks only "decreasing", the paper gives no number)."""
+
+
+@dataclass(frozen=True)
+class ScalabilityConfig:
+    """A trained rotation policy at other swarm sizes."""
+
+    run: Path | None = None
+    """Run directory of a trained rotation policy; None = train one at train_n_agents into
+    <study dir>/policy (resumed if it exists)."""
+    sizes: tuple[int, ...] = (5, 9, 15, 20, 30, 45, 60, 100, 200)
+    """Evaluation swarm sizes N."""
+    retrain: bool = False
+    """Also train a policy at each size (a sweep: local workers or Ray) and evaluate it there."""
+    episodes: int = 10
+    """Evaluation episodes per size (the paper: 10)."""
+    max_steps: int = 1000
+    """Actions per evaluation episode."""
+    eval_envs: int = 5
+    """Envs simulated together."""
+    eval_seed: int = 0
+    """Seed of the evaluation envs."""
+    study_dir: Path = Path("runs/studies/scalability")
+    """Study directory."""
+    train_n_agents: int = 30
+    """Training size of the policy trained when no run is given (and the normalisation size)."""
+    train_episode_length: int = 370
+    """Actions per training episode."""
+    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
+    """Training (counterfactual credit) of the policy / the retrained ones (flags without prefix)."""
+    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
+    """Where the trainings run (local workers or Ray)."""
+
+    def __post_init__(self) -> None:
+        if not self.sizes or not all(isinstance(n, int) and 1 <= n <= 1000 for n in self.sizes):
+            raise ValueError(f"sizes must be ints in [1, 1000], got {self.sizes}")
+        for name in ("episodes", "max_steps", "eval_envs", "train_n_agents", "train_episode_length"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+PRESETS = {
+    "quick": ("Smoke test: a tiny policy trained at 6, evaluated at 3, 6 and 12 robots.",
+              ScalabilityConfig(sizes=(3, 6, 12), episodes=2, max_steps=30, eval_envs=2,
+                                study_dir=Path("runs/studies/scalability-quick"), train_n_agents=6,
+                                train_episode_length=20,
+                                train=TrainConfig(num_envs=2, steps_per_batch=10, total_steps=80,
+                                                  checkpoint_every=0, histogram_every=0,
+                                                  ppo=PPOConfig()))),
+    "paper": ("The study: sizes 5-200, 10 episodes of 1000 actions, a policy of the default "
+              "rotation preset at 30 robots (trained first unless --run is given).",
+              ScalabilityConfig(train=TrainConfig(num_envs=4, steps_per_batch=15, total_steps=37_000,
+                                                  checkpoint_every=20, histogram_every=10,
+                                                  ppo=PPOConfig()))),
+}
+
+
+def main(args: list[str] | None = None) -> list[dict]:
+    """Parse the CLI, get the policy (and the retrained ones), evaluate; returns the rows."""
+    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="scalability.py")
+    from swarm_rl import load_run, studies
+    from swarm_rl.envs import make_env
+    from swarm_rl.sweep import RunSpec, run_study, write_rows
+
+    def spec(name: str, n: int) -> RunSpec:
+        return RunSpec(name, studies.train_run, dict(
+            task="rotation", make_env=make_env, train=replace(cfg.train, progress=False),
+            n_agents=n, env_options={"max_steps": cfg.train_episode_length}, eval_episodes=1,
+            eval_steps=cfg.max_steps, eval_envs=1))
+
+    specs = [] if cfg.run is not None else [spec("policy", cfg.train_n_agents)]
+    if cfg.retrain:
+        specs += [spec(f"retrained-n{n}", n) for n in cfg.sizes if n != cfg.train_n_agents]
+    failed = [r for r in run_study(specs, cfg.study_dir, cfg.sweep) if r["status"] != "ok"] if specs else []
+    if any(r["name"] == "policy" for r in failed):
+        raise RuntimeError(f"training the policy failed: {failed[0]['error']}")
+    run = cfg.run or cfg.study_dir / "policy"
+    policy, options = load_run(run, expect={"task": "rotation"})
+    options = {k: v for k, v in options.items() if k not in ("task", "n_agents")}
+    options["max_steps"] = cfg.max_steps
+
+    def make_eval_env(n: int, seed: int):
+        return make_env("rotation", n_agents=n, **options, num_envs=min(cfg.eval_envs, cfg.episodes),
+                        seed=seed)
+
+    trained_at = int(load_run(run).env_options["n_agents"])
+    rows = studies.size_sweep(policy, make_eval_env, cfg.sizes, reference_size=trained_at,
+                              episodes=cfg.episodes, max_steps=cfg.max_steps, seed=cfg.eval_seed)
+    for r in rows:
+        r.update({"policy": str(run), "trained_at": trained_at, "retrained": False})
+    retrained = []
+    if cfg.retrain:
+        for n in cfg.sizes:
+            path = run if (n == trained_at) else cfg.study_dir / f"retrained-n{n}"
+            if not (path / "checkpoint.pt").exists():
+                continue
+            (row,) = studies.size_sweep(load_run(path).policy, make_eval_env, [n], reference_size=n,
+                                        episodes=cfg.episodes, max_steps=cfg.max_steps,
+                                        seed=cfg.eval_seed)
+            row.update({"policy": str(path), "trained_at": n, "retrained": True})
+            retrained.append(row)
+        base = next((r["abs_omega_mean"] for r in retrained if r["n_agents"] == trained_at), None)
+        for r in retrained:  # normalised to the policy trained (and evaluated) at trained_at
+            r["normalised"] = r["abs_omega_mean"] / base if base else float("nan")
+            r["normalised_to"] = trained_at
+    write_rows(rows + retrained, cfg.study_dir / "scalability.csv")
+    studies.log_study_scalars(cfg.study_dir, "scalability/normalised_abs_omega",
+                              [(r["n_agents"], r["normalised"]) for r in rows])
+    studies.log_study_scalars(cfg.study_dir, "scalability/touching_robots",
+                              [(r["n_agents"], r["touching"]) for r in rows])
+    series = {f"trained at {trained_at}, not retrained": (
+        [r["n_agents"] for r in rows], [r["normalised"] for r in rows],
+        [r["normalised_std"] for r in rows])}
+    if retrained:
+        studies.log_study_scalars(cfg.study_dir, "scalability/retrained_normalised_abs_omega",
+                                  [(r["n_agents"], r["normalised"]) for r in retrained])
+        series["retrained at each N"] = ([r["n_agents"] for r in retrained],
+                                         [r["normalised"] for r in retrained], None)
+    png = studies.plot_lines(cfg.study_dir / "scalability.png", series, xlabel="swarm size N",
+                             ylabel=f"|omega| / |omega| at N = {trained_at}", logx=True,
+                             title="Scalability", reference=(*PAPER, "paper Fig. 6D (trained at ~35)"))
+    for r in rows + retrained:
+        print(f"N={r['n_agents']}{' (retrained)' if r['retrained'] else ''}: |omega| "
+              f"{r['abs_omega_mean']:.4g} -> {r['normalised']:.3f}, touching {r['touching']:.1f} "
+              f"robots")
+    print(f"{cfg.study_dir}/scalability.csv" + (f", {png}" if png else " (no PNG: pip install "
+                                                 "'swarm-rl[plots]')"))
+    return rows + retrained
+
+
+if __name__ == "__main__":
+    main()
