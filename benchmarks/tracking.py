@@ -7,7 +7,7 @@ shot and read noise, illumination gradient and vignetting, size and contrast jit
 of which a third are packed in rows along both sides of the rod, touching each other and the
 rod. Timing: detect + link on ONE core (cv2.setNumThreads(1), BLAS threads 1), median per frame.
 The moving episode is the physics engine's experiment preset with random actions, filmed
-``--frames-per-action`` times per 10 s action. trackpy (optional, ``pip install trackpy``) runs
+``--frames-per-action`` times per 10 s action (33: the lab's 3.3 Hz). trackpy (optional, ``pip install trackpy``) runs
 locate + link on the same frames as an anchor (it gets the flattened |I/I0 - 1| image, on which
 a Janus disc is one bright blob; trackpy has no orientation).
 """
@@ -88,7 +88,7 @@ def line(name, value, target, ok):
 
 
 def static_accuracy(args, cam, rng):
-    pos, ori, pos_packed, rod_c, rod_a, times = [], [], [], [], [], []
+    pos, ori, pos_packed, rod_c, rod_a, times, cpu = [], [], [], [], [], [], []
     n_truth = n_found = n_false = n_touch = n_touch_found = 0
     frames = []
     for _ in range(args.frames):
@@ -100,10 +100,11 @@ def static_accuracy(args, cam, rng):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", TrackingWarning)
             detect(frame, CAL)  # warm caches
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             det = detect(frame, CAL)
             tracker.update_detections(det, 0.0)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         r, c, d = match(robots[:, :2], det.robots_um[:, :2])
         n_truth += len(robots)
         n_found += len(r)
@@ -134,8 +135,8 @@ def static_accuracy(args, cam, rng):
     line("recall", f"{100 * recall:.1f}% ({n_found}/{n_truth})", ">= 99%", recall >= 0.99)
     line("robots touching the rod found", f"{n_touch_found}/{n_touch}", "all", n_touch_found == n_touch)
     line("false detections (no debris)", f"{n_false}", "0", n_false == 0)
-    ms = 1e3 * np.median(times)
-    line("detect + link per frame, 1 core (ms, median)", f"{ms:.1f}", "<= 25", ms <= 25)
+    ms, ms_cpu = 1e3 * np.median(times), 1e3 * np.median(cpu)
+    line("detect + link per frame, 1 core (ms, median)", f"{ms:.1f} wall, {ms_cpu:.1f} CPU", "<= 25", ms <= 25)
     return frames, pos
 
 
@@ -152,19 +153,19 @@ def debris(args, rng):
 def episode(args, rng):
     from swarm_rl.envs.physics import PhysicsParams, step
 
-    params = PhysicsParams.experiment(n_substeps=500 // args.frames_per_action, stop_distance_um=np.inf,
-                                      stop_angle_rad=np.inf)
+    n_sub = max(500 // args.frames_per_action, 1)  # 20 ms substeps: 15 per frame at 33 frames per action
+    params = PhysicsParams.experiment(n_substeps=n_sub, stop_distance_um=np.inf, stop_angle_rad=np.inf)
     cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 3)
     robots, rods, _, _ = packed_scene(rng, rod=(0.0, 0.0, 1.0))
     robots, rods = robots[None], rods[None]
     tracker = Tracker(CAL, n_max=220, max_step_um=3.0, keep_frames=10)
-    dt_frame = 10.0 / args.frames_per_action
+    dt_frame = n_sub * params.dt_s
     slot_of = None
     changed = np.zeros(robots.shape[1], bool)
     min_gap = np.full(robots.shape[1], np.inf)
     lost_frames = 0
     n_frames = args.actions * args.frames_per_action
-    times = []
+    times, cpu = [], []
     ambiguous = 0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", TrackingWarning)
@@ -173,9 +174,10 @@ def episode(args, rng):
             for f in range(args.frames_per_action):
                 k = a * args.frames_per_action + f
                 frame = cam.render(robots[0], rods[0])
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 state = tracker.update(frame, k * dt_frame)
                 times.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
                 ambiguous += sum(e.kind == "ambiguous" for e in state.events)
                 truth = robots[0, :, :2]
                 d = np.hypot(truth[:, None, 0] - truth[None, :, 0], truth[:, None, 1] - truth[None, :, 1])
@@ -200,7 +202,8 @@ def episode(args, rng):
          "0", changed[apart].sum() == 0)
     print(f"  identity changes, all robots: {int(changed.sum())} of {len(changed)}; robot-frames not "
           f"matched to a present slot: {lost_frames}; ambiguous-link events: {ambiguous}")
-    print(f"  tracker.update (detect + link) per frame, 1 core: median {1e3 * np.median(times):.1f} ms")
+    print(f"  tracker.update (detect + link) per frame, 1 core: median {1e3 * np.median(times):.1f} ms wall, "
+          f"{1e3 * np.median(cpu):.1f} ms CPU")
 
 
 def trackpy_anchor(frames, ours_pos):
@@ -246,7 +249,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=5, help="static frames for accuracy and timing")
     p.add_argument("--actions", type=int, default=100, help="actions of the moving episode (0: skip)")
-    p.add_argument("--frames-per-action", type=int, default=10, help="frames per 10 s action (lab: ~33)")
+    p.add_argument("--frames-per-action", type=int, default=33, help="frames per 10 s action (the lab's 3.3 Hz)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-trackpy", action="store_true")
     args = p.parse_args()
@@ -258,10 +261,13 @@ def main() -> None:
     cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
     robots, rods, _, _ = packed_scene(rng)
     cam.render(robots, rods)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(5):
         cam.render(robots, rods)
-    print(f"camera render per frame (200 robots, 1 rod): {1e3 * (time.perf_counter() - t0) / 5:.1f} ms")
+    print(f"camera render per frame (200 robots, 1 rod): {1e3 * (time.perf_counter() - t0) / 5:.1f} ms wall, "
+          f"{1e3 * (time.process_time() - c0) / 5:.1f} ms CPU")
+    print(f"load average when starting: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (timings are "
+          "inflated on a loaded machine)")
     frames, pos = static_accuracy(args, cam, rng)
     debris(args, rng)
     if not args.no_trackpy:

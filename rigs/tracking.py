@@ -413,7 +413,7 @@ class _RobotFinder:
         c_fit, cap_fit, amp, ncc = fitter.fit(c_fit[hopeful], cap_fit[hopeful], iterations=2)
         ok, quality = self._accept(c_fit, cap_fit, amp, ncc, cand, votes)
         c_fit, cap_fit, amp, quality = c_fit[ok], cap_fit[ok], amp[ok], quality[ok]
-        keep = _suppress_duplicates(c_fit, quality, 0.8 * r)
+        keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
         c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
         residual = self.dev.copy() if cfg.deblend_passes else None
         if residual is not None:
@@ -427,7 +427,7 @@ class _RobotFinder:
             if len(new):
                 far = np.ones(len(new), bool)
                 if len(c_fit):
-                    far = cKDTree(c_fit).query(new, k=1)[0] > 0.8 * r
+                    far = cKDTree(c_fit).query(new, k=1)[0] > _EXCLUSION * r
                 new, votes_new = new[far], self._support()[far]
             if len(new) == 0:
                 break
@@ -449,7 +449,7 @@ class _RobotFinder:
                 fitter.subtract(residual, c_fit[crowded], cap_fit[crowded], amp[crowded], sign=-1.0)
                 c_fit[crowded], cap_fit[crowded], amp[crowded] = out[0], out[1], out[2]
                 fitter.subtract(residual, c_fit[crowded], cap_fit[crowded], amp[crowded])
-            keep = _suppress_duplicates(c_fit, quality, 0.8 * r)
+            keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
             if len(keep) < len(c_fit):
                 gone = np.setdiff1d(np.arange(len(c_fit)), keep)
                 fitter.subtract(residual, c_fit[gone], cap_fit[gone], amp[gone], sign=-1.0)
@@ -566,6 +566,7 @@ def _steerable_kernels(r: float):
     return k0, kc, ks, ideal
 
 
+_EXCLUSION = 1.5  # two robots are never closer than this many radii (they would overlap)
 _MIN_LEARN = 8  # isolated robots needed to learn the frame's template (else a generic one)
 
 

@@ -221,3 +221,24 @@ def test_tracker_bad_arguments():
         TrackingConfig(min_quality=2.0)
     with pytest.raises(TypeError):
         TrackingConfig(cap_leads=True)
+
+
+def test_robots_packed_along_the_rod_are_found():
+    """Two rows touching each other and the rod (the task's hard case): deblending finds them."""
+    rng = np.random.default_rng(4)
+    rod = np.array([[0.0, -20.0, 0.0]])
+    xs = np.arange(-45.0, 46.0, 6.15)
+    rows = [np.c_[xs, np.full_like(xs, -20.0 + side * 6.15)] for side in (1, -1)]
+    rows.append(np.c_[xs[:-1] + 3.075, np.full(len(xs) - 1, -20.0 + 6.15 + 5.33)])  # second row, hexagonal
+    lone = np.c_[np.arange(-50.0, 51.0, 14.0), np.full(8, 40.0)]
+    xy = np.concatenate(rows + [lone])
+    robots = np.c_[xy, rng.uniform(-np.pi, np.pi, len(xy))]
+    cam = MicroscopeCamera(CAL, SHAPE, seed=6)
+    det = detect(cam.render(robots, rod), CAL)
+    r, c, d = _match(robots, det.robots_um)
+    assert len(r) >= len(robots) - 1 and len(det.robots_um) <= len(r) + 1  # one miss or one extra at most
+    assert np.percentile(d, 95) < 0.3  # the issue's 95th-percentile bound
+    assert abs(np.degrees((det.rods_um[0, 2] + np.pi / 2) % np.pi - np.pi / 2)) < 0.5  # rod-angle bound
+    assert np.hypot(*(det.rods_um[0, :2] - rod[0, :2])) < 0.3  # rod-centre bound
+    without = detect(cam.render(robots, rod), CAL, TrackingConfig(deblend_passes=0))
+    assert len(_match(robots, without.robots_um)[0]) < len(r)  # the passes are what finds them
