@@ -163,7 +163,8 @@ def episode(args, rng):
     slot_of = None
     changed = np.zeros(robots.shape[1], bool)
     min_gap = np.full(robots.shape[1], np.inf)
-    lost_frames = 0
+    seen_in_field = total_in_field = 0
+    r_px = 0.5 * D_UM / CAL.um_per_px
     n_frames = args.actions * args.frames_per_action
     times, cpu = [], []
     ambiguous = 0
@@ -187,10 +188,14 @@ def episode(args, rng):
                 r, c, _ = match(truth, state.robots_um[occupied, :2])
                 slots = np.full(len(truth), -1)
                 slots[r] = occupied[c]
+                px = CAL.um_to_px(truth)
+                in_field = ((px[:, 0] > r_px) & (px[:, 1] > r_px) & (px[:, 0] < SHAPE[1] - 1 - r_px)
+                            & (px[:, 1] < SHAPE[0] - 1 - r_px))
+                seen_in_field += int((in_field & (slots >= 0)).sum())
+                total_in_field += int(in_field.sum())
                 if slot_of is None:
                     slot_of = slots.copy()
                 else:
-                    lost_frames += int(((slots < 0) & (slot_of >= 0)).sum())
                     changed |= (slots >= 0) & (slot_of >= 0) & (slots != slot_of)
                     fresh = slot_of < 0
                     slot_of[fresh] = slots[fresh]
@@ -200,8 +205,10 @@ def episode(args, rng):
           f"({n_frames} frames, {dt_frame:.1f} s apart), experiment preset, random actions")
     line("identity changes, robots kept > 1 radius apart", f"{int(changed[apart].sum())} of {int(apart.sum())}",
          "0", changed[apart].sum() == 0)
-    print(f"  identity changes, all robots: {int(changed.sum())} of {len(changed)}; robot-frames not "
-          f"matched to a present slot: {lost_frames}; ambiguous-link events: {ambiguous}")
+    print(f"  identity changes, all robots: {int(changed.sum())} of {len(changed)}; ambiguous-link events: "
+          f"{ambiguous}")
+    line("per-frame recall of robots inside the field", f"{100 * seen_in_field / total_in_field:.2f}%",
+         ">= 99%", seen_in_field >= 0.99 * total_in_field)
     print(f"  tracker.update (detect + link) per frame, 1 core: median {1e3 * np.median(times):.1f} ms wall, "
           f"{1e3 * np.median(cpu):.1f} ms CPU")
 
