@@ -11,7 +11,6 @@ import functools
 import math
 import warnings
 from dataclasses import dataclass, field, fields
-from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -48,19 +47,8 @@ class TrackingConfig:
     """Total degree of the 2-D polynomial fitted to the illumination (flat-field), 0-6."""
     background_block_px: int = 16
     """Block size of the low-resolution image the illumination is fitted on, px."""
-    edge_snr: float = 4.0
-    """Gradient magnitude counted as an edge, in multiples of the frame's gradient noise."""
-    min_edge: float = 0.015
-    """Lowest gradient counted as an edge, relative intensity per px (floors edge_snr on very
-    clean frames)."""
-    candidates: Literal["template", "votes"] = "template"
-    """How robots are first found: peaks of a steerable matched filter ('template') or of
-    radial-symmetry edge votes ('votes')."""
     min_score: float = 0.4
     """Matched-filter score a candidate needs (1 = the generic robot's own score)."""
-    min_votes: float = 0.3
-    """Edge votes a robot needs at its centre, as a fraction of what a whole, isolated disc gets
-    (its circumference times a 3 px wide edge)."""
     min_cap_contrast: float = 0.15
     """Darkness difference between the capped and the uncapped half (fractions of the local
     background) a robot needs; also what a confident orientation needs."""
@@ -68,13 +56,10 @@ class TrackingConfig:
     """Mean brightening of the uncapped half over the background a robot needs (bright-field
     silica is brighter than the background; set it below -1 to switch the test off)."""
     min_match: float = 0.6
-    """Normalised correlation with the robot template (learned from the frame's isolated robots)
-    a detection needs, in [-1, 1]."""
+    """Normalised correlation with the robot template a detection needs, in [-1, 1]."""
     deblend_passes: int = 2
     """Passes that subtract the robots found so far and look for more in the residual (finds
     robots hidden in packed clusters; 0 = one pass)."""
-    refine_iterations: int = 3
-    """Iterations of the sub-pixel centre refinement."""
     rod_threshold: float = 0.15
     """Darkness (1 - I / background) above which a pixel may belong to a rod."""
     min_quality: float = 0.5
@@ -84,12 +69,11 @@ class TrackingConfig:
     debris: robots on or next to it are flagged low quality."""
 
     def __post_init__(self) -> None:
-        for name in ("robot_diameter_um", "rod_length_um", "rod_width_um", "edge_snr", "min_edge",
-                     "bubble_area_robots"):
+        for name in ("robot_diameter_um", "rod_length_um", "rod_width_um", "bubble_area_robots"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"TrackingConfig.{name} must be a positive number, got {v!r}")
-        for name, lo, hi in (("min_votes", 0.0, 1.0), ("min_cap_contrast", 0.0, 2.0),
+        for name, lo, hi in (("min_score", 0.0, 2.0), ("min_cap_contrast", 0.0, 2.0),
                              ("rod_threshold", 0.0, 1.0), ("min_quality", 0.0, 1.0),
                              ("min_match", -1.0, 1.0)):
             v = getattr(self, name)
@@ -99,12 +83,10 @@ class TrackingConfig:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ValueError(f"TrackingConfig.min_body_contrast must be a finite number, got {v!r}")
         for name, lo, hi in (("background_degree", 0, 6), ("background_block_px", 4, 256),
-                             ("refine_iterations", 1, 20), ("deblend_passes", 0, 5)):
+                             ("deblend_passes", 0, 5)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not (lo <= v <= hi):
                 raise ValueError(f"TrackingConfig.{name} must be an int in [{lo}, {hi}], got {v!r}")
-        if self.candidates not in get_args(TrackingConfig.__annotations__["candidates"]) and self.candidates not in ("template", "votes"):
-            raise ValueError(f"TrackingConfig.candidates must be 'template' or 'votes', got {self.candidates!r}")
         if not isinstance(self.cap_trails, bool):
             raise TypeError(f"TrackingConfig.cap_trails must be a bool, got {self.cap_trails!r}")
 
@@ -290,8 +272,6 @@ def _unreadable(img: np.ndarray, full: float | None) -> str | None:
     return None
 
 
-_MAX_REFINE_PX = 2.5  # largest move of a centre away from its vote peak, px
-_EDGE_WIDTH_PX = 3.0  # radial width of a blurred disc edge above threshold: a full disc's votes
 
 
 class _RobotFinder:
@@ -299,66 +279,7 @@ class _RobotFinder:
 
     def __init__(self, dev: np.ndarray, r_px: float, cfg: TrackingConfig):
         self.dev, self.r, self.cfg = dev, r_px, cfg
-        self._grad = None
         self.pad = int(math.ceil(r_px + 2))
-        self.full_votes = 2 * math.pi * r_px * _EDGE_WIDTH_PX
-
-    @property
-    def gx(self) -> np.ndarray:
-        return self._gradients()[0]
-
-    @property
-    def gy(self) -> np.ndarray:
-        return self._gradients()[1]
-
-    def _gradients(self):
-        if self._grad is None:  # only the radial-symmetry steps need them
-            self._grad = (cv2.Sobel(self.dev, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
-                          cv2.Sobel(self.dev, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
-        return self._grad
-
-    def _noise(self) -> float:
-        d = self.dev[::16, :]
-        diff = d[:, 1:] - d[:, :-1]
-        return float(np.median(np.abs(diff))) * 1.4826 / math.sqrt(2.0)
-
-    def candidates(self) -> np.ndarray:
-        """(C, 2) x_px, y_px of vote peaks."""
-        h, w = self.dev.shape
-        mag = cv2.magnitude(self.gx, self.gy)
-        thr = max(self.cfg.min_edge, self.cfg.edge_snr * 0.433 * self._noise())
-        idx = np.flatnonzero(mag > thr)
-        if len(idx) == 0:
-            self.peak_votes = np.zeros(0)
-            return np.zeros((0, 2))
-        ys, xs = np.divmod(idx, w)
-        m = mag.ravel()[idx]
-        ux, uy = self.gx.ravel()[idx] / m, self.gy.ravel()[idx] / m
-        votes = []
-        hh, ww = (h + 1) // 2, (w + 1) // 2  # votes binned on a 2-px grid: candidates need ~1 px
-        for sign in (1.0, -1.0):  # the edge may be brighter or darker inside: vote both ways
-            vx = ((xs + sign * self.r * ux + 0.5) * 0.5).astype(np.int64)
-            vy = ((ys + sign * self.r * uy + 0.5) * 0.5).astype(np.int64)
-            ok = (vx >= 0) & (vx < ww) & (vy >= 0) & (vy < hh)
-            votes.append(vy[ok] * ww + vx[ok])
-        acc = np.bincount(np.concatenate(votes), minlength=hh * ww).astype(np.float32).reshape(hh, ww)
-        acc = cv2.boxFilter(acc, -1, (3, 3), normalize=False)
-        k = max(3, int(2 * round(0.3 * self.r) + 1))
-        peak = cv2.dilate(acc, np.ones((k, k), np.uint8))  # a square window: fast in OpenCV
-        need = self.cfg.min_votes * self.full_votes
-        ys, xs = np.nonzero((acc >= peak) & (acc >= need))
-        # sub-cell position: vote centroid over the 3 x 3 cells around the peak
-        cx, cy, sw = np.zeros(len(xs)), np.zeros(len(xs)), np.zeros(len(xs))
-        raw = cv2.boxFilter(acc, -1, (1, 1), normalize=False)
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                v = raw[np.clip(ys + dy, 0, hh - 1), np.clip(xs + dx, 0, ww - 1)]
-                cx += v * dx
-                cy += v * dy
-                sw += v
-        self.peak_votes = acc[ys, xs]
-        cand = np.stack([2.0 * (xs + cx / sw) + 0.5, 2.0 * (ys + cy / sw) + 0.5], -1)
-        return cand
 
     def candidates_mf(self, img: np.ndarray) -> np.ndarray:
         """(C, 2) x_px, y_px of peaks of a steerable matched filter on the half-resolution
@@ -380,7 +301,7 @@ class _RobotFinder:
         # parabolic sub-cell peak
         dx = 0.5 * (score[ys, xm] - score[ys, xp]) / np.minimum(score[ys, xm] - 2 * s0 + score[ys, xp], -1e-9)
         dy = 0.5 * (score[ym, xs] - score[yp, xs]) / np.minimum(score[ym, xs] - 2 * s0 + score[yp, xs], -1e-9)
-        self.peak_votes = s0
+        self.peak_score = s0
         return np.stack([2.0 * (xs + np.clip(dx, -1, 1)) + 0.5, 2.0 * (ys + np.clip(dy, -1, 1)) + 0.5], -1)
 
     def _patch(self, arr: np.ndarray, cint: np.ndarray, grow: int = 0) -> np.ndarray:
@@ -393,25 +314,17 @@ class _RobotFinder:
     def find(self) -> tuple[np.ndarray, np.ndarray]:
         """-> (K, 3) x_px, y_px, heading angle in the image (rad); (K,) quality."""
         cfg, r = self.cfg, self.r
-        cand = self.candidates_mf(self.dev) if cfg.candidates == "template" else self.candidates()
+        cand = self.candidates_mf(self.dev)
         if len(cand) == 0:
             return np.zeros((0, 3)), np.zeros(0)
-        votes = self._support()
+        support = self._support()
         cap_angle = self._cap_guess(self.dev, cand)
-        # a template of this frame's robots from the isolated ones (their radial-symmetry
-        # centres are unbiased); then every candidate, crowded or not, is fitted with it
         fitter = _TemplateFit(self.dev, r, self.pad)
-        lone = np.flatnonzero(_isolated(cand, 2.2 * r) & (votes >= 1.0))
-        if len(lone) >= _MIN_LEARN:
-            c_lone, cap_lone, contrast = self._radial(cand[lone])
-            good = contrast >= 2 * cfg.min_cap_contrast
-            if good.sum() >= _MIN_LEARN:
-                fitter.learn(c_lone[good], cap_lone[good])
         c_fit, cap_fit, amp, ncc = fitter.fit(cand, cap_angle, iterations=2)
         hopeful = ncc >= cfg.min_match - 0.25  # two steps tell most non-robots apart: drop them early
-        cand, votes = cand[hopeful], votes[hopeful]
+        cand, support = cand[hopeful], support[hopeful]
         c_fit, cap_fit, amp, ncc = fitter.fit(c_fit[hopeful], cap_fit[hopeful], iterations=2)
-        ok, quality = self._accept(c_fit, cap_fit, amp, ncc, cand, votes)
+        ok, quality = self._accept(c_fit, cap_fit, amp, ncc, cand, support)
         c_fit, cap_fit, amp, quality = c_fit[ok], cap_fit[ok], amp[ok], quality[ok]
         keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
         c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
@@ -428,12 +341,12 @@ class _RobotFinder:
                 far = np.ones(len(new), bool)
                 if len(c_fit):
                     far = cKDTree(c_fit).query(new, k=1)[0] > _EXCLUSION * r
-                new, votes_new = new[far], self._support()[far]
+                new, support_new = new[far], self._support()[far]
             if len(new) == 0:
                 break
             fit_new = _TemplateFit(residual, r, self.pad, fitter.template)
             n_c, n_cap, n_amp, n_ncc = fit_new.fit(new, self._cap_guess(residual, new))
-            n_ok, n_q = self._accept(n_c, n_cap, n_amp, n_ncc, new, votes_new)
+            n_ok, n_q = self._accept(n_c, n_cap, n_amp, n_ncc, new, support_new)
             if not n_ok.any():
                 break
             n_c, n_cap, n_amp, n_q = n_c[n_ok], n_cap[n_ok], n_amp[n_ok], n_q[n_ok]
@@ -465,15 +378,13 @@ class _RobotFinder:
         x0, y0 = max(int(xy[:, 0].min()) - m, 0) & ~1, max(int(xy[:, 1].min()) - m, 0) & ~1
         x1, y1 = min(int(xy[:, 0].max()) + m, w), min(int(xy[:, 1].max()) + m, h)
         if x1 - x0 < 4 * self.r or y1 - y0 < 4 * self.r:
-            self.peak_votes = np.zeros(0)
+            self.peak_score = np.zeros(0)
             return np.zeros((0, 2))
         return self.candidates_mf(img[y0:y1, x0:x1]) + [x0, y0]
 
     def _support(self) -> np.ndarray:
-        """The last candidates' peak strength, 1 = a clear robot."""
-        if self.cfg.candidates == "votes":
-            return self.peak_votes / self.full_votes / (2.0 * self.cfg.min_votes)
-        return self.peak_votes / (2.0 * self.cfg.min_score)
+        """The last candidates' peak strength, 1 = twice the score a candidate needs."""
+        return self.peak_score / (2.0 * self.cfg.min_score)
 
     def _cap_guess(self, img: np.ndarray, c: np.ndarray) -> np.ndarray:
         cint = np.rint(c).astype(np.int64)
@@ -483,37 +394,6 @@ class _RobotFinder:
         py = off[None, :, None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
         mx, my, _ = _cap_moment(dv, px, py, self.r)
         return np.arctan2(my, mx)
-
-    def _radial(self, cand: np.ndarray):
-        """Radial-symmetry centres (unbiased for isolated robots), cap angles and contrasts."""
-        r = self.r
-        c = cand.astype(np.float64)
-        off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
-        for _ in range(2):  # re-centre the patches once the centre has moved by a pixel
-            cint = np.rint(c).astype(np.int64)
-            big = self._patch(self.dev, cint, grow=1)
-            dv = big[:, 1:-1, 1:-1]
-            # 3 x 3 Sobel on the patches (only these few need gradients)
-            dxs = big[:, :, 2:] - big[:, :, :-2]
-            dys = big[:, 2:, :] - big[:, :-2, :]
-            gx = (dxs[:, :-2, :] + 2 * dxs[:, 1:-1, :] + dxs[:, 2:, :]) * np.float32(0.125)
-            gy = (dys[:, :, :-2] + 2 * dys[:, :, 1:-1] + dys[:, :, 2:]) * np.float32(0.125)
-            px = off[None, None, :] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]  # pixel - centre
-            py = off[None, :, None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
-            cap_x, cap_y, _ = _cap_moment(dv, px, py, r)
-            for _ in range(self.cfg.refine_iterations):
-                shift = _radial_centre(gx, gy, px, py, r, cap_x, cap_y)
-                # stay within reach of the candidate: in crowds the lines can lead astray
-                total = c + shift - cand
-                norm = np.hypot(total[:, 0], total[:, 1])
-                total *= np.minimum(1.0, _MAX_REFINE_PX / np.maximum(norm, 1e-12))[:, None]
-                shift = cand + total - c
-                c += shift
-                px -= shift[:, 0, None, None].astype(np.float32)
-                py -= shift[:, 1, None, None].astype(np.float32)
-        mx, my, _ = _cap_moment(dv, px, py, r)
-        contrast = np.hypot(mx, my) / (2.0 * (r - 1.0) / (3.0 * math.pi))
-        return c, np.arctan2(my, mx), contrast
 
     def _accept(self, c_fit, cap_fit, amp, ncc, cand, support):
         """Which fitted candidates are robots, and their quality in [0, 1]."""
@@ -567,7 +447,6 @@ def _steerable_kernels(r: float):
 
 
 _EXCLUSION = 1.5  # two robots are never closer than this many radii (they would overlap)
-_MIN_LEARN = 8  # isolated robots needed to learn the frame's template (else a generic one)
 
 
 def _isolated(c: np.ndarray, dist: float) -> np.ndarray:
@@ -628,9 +507,6 @@ class _TemplateFit:
                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).reshape(k, p, p)
         # the rendered sprite was cut by the window around its rounded centre: close enough here
         return t * own[:, None, None].astype(np.float32)
-
-    def learn(self, c: np.ndarray, angle: np.ndarray) -> None:
-        self.template = self._sample(c, angle).mean(axis=0)
 
     def subtract(self, img: np.ndarray, c: np.ndarray, angle: np.ndarray, amp: np.ndarray,
                  sign: float = 1.0) -> None:
@@ -725,39 +601,6 @@ def _cap_moment(dv, px, py, r):
     area = disc.sum(axis=(1, 2))
     wd = disc * dv
     return -(wd * px).sum(axis=(1, 2)) / area, -(wd * py).sum(axis=(1, 2)) / area, disc
-
-
-def _radial_centre(gx, gy, px, py, r, cap_x, cap_y) -> np.ndarray:
-    """One step of the radial-symmetry centre (Parthasarathy 2012): the point nearest, in the
-    gradient-weighted least-squares sense, to the gradient lines of the disc's rim.
-    gx, gy, px, py: (K, P, P); cap_x, cap_y: (K,) direction of the cap. Returns the (K, 2) shift.
-
-    Only the rim (r - 2.5 <= d <= r + 1.5) is used, and not where the cap's terminator meets
-    it: there the terminator's gradient (along the cap axis) bends the lines off the centre.
-    Leaving out a band symmetric about the terminator keeps the estimate unbiased."""
-    d = np.sqrt(px * px + py * py)
-    win = np.clip(r + 1.5 - d, 0.0, 1.0) * np.clip(d - (r - 2.5), 0.0, 1.0)
-    norm = np.hypot(cap_x, cap_y) + 1e-12
-    along = np.abs(px * (cap_x / norm)[:, None, None] + py * (cap_y / norm)[:, None, None])
-    win = win * np.clip(along - 2.0, 0.0, 1.0)
-    # lines that do not point at the current centre (neighbours' edges) count less
-    g2 = gx * gx + gy * gy
-    cos2 = (px * gx + py * gy) ** 2 / np.maximum(g2 * d * d, 1e-18)
-    win = win * cos2 * cos2
-    a11 = (win * gy * gy).sum(axis=(1, 2))
-    a12 = -(win * gx * gy).sum(axis=(1, 2))
-    a22 = (win * gx * gx).sum(axis=(1, 2))
-    cross = px * gy - py * gx  # the line through p along g misses the centre by cross / |g|
-    b1 = (win * cross * gy).sum(axis=(1, 2))
-    b2 = -(win * cross * gx).sum(axis=(1, 2))
-    det = a11 * a22 - a12 * a12
-    det = np.where(np.abs(det) > 1e-18, det, np.inf)
-    sx = (a22 * b1 - a12 * b2) / det
-    sy = (a11 * b2 - a12 * b1) / det
-    shift = np.stack([sx, sy], -1)
-    step = np.hypot(sx, sy)
-    limit = 0.5 * r
-    return shift * np.minimum(1.0, limit / np.maximum(step, 1e-12))[:, None]
 
 
 def _suppress_duplicates(xy: np.ndarray, quality: np.ndarray, min_dist: float) -> np.ndarray:

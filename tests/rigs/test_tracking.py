@@ -1,6 +1,5 @@
 """Detection accuracy on synthetic frames of known truth, identities, and every bad input."""
 
-import warnings
 
 import numpy as np
 import pytest
