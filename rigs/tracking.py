@@ -215,14 +215,14 @@ def detect(frame, calibration: Calibration, config: TrackingConfig | None = None
     if unreadable:
         return _warn_all(Detections.empty((unreadable,)))
     bg = _background(img, cfg)
-    if bg is None or not (bg > 1e-6 * (full or float(np.abs(img).max()))).all():
+    if bg is None or not cv2.minMaxLoc(bg)[0] > 1e-6 * (full or cv2.minMaxLoc(np.abs(img))[1]):
         return _warn_all(Detections.empty(("the illumination could not be estimated (dark or "
                                            "uneven frame): no detections",)))
     dev = cv2.divide(img, bg)
     dev -= np.float32(1.0)
     messages: list[str] = []
     if full is not None:
-        sat = float(np.count_nonzero(img >= full)) / img.size
+        sat = float(np.count_nonzero(frame == int(full))) / frame.size
         if sat > 0.01:
             messages.append(f"{100 * sat:.1f}% of the pixels are saturated: lower the exposure")
     finder = _RobotFinder(dev, r_px, cfg)
@@ -259,7 +259,7 @@ def _warn_all(det: Detections) -> Detections:
 
 
 def _unreadable(img: np.ndarray, full: float | None) -> str | None:
-    lo, hi = float(img.min()), float(img.max())
+    lo, hi, _, _ = cv2.minMaxLoc(img)
     med = float(np.median(img[::7, ::7]))
     if full is not None and med <= 0.01 * full:
         return f"black frame (median {med:g} of {full:g}): no detections (light off or shutter closed?)"
