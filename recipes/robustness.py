@@ -6,7 +6,8 @@ fraction p = 0, 0.1, ..., 1 of the robots acting randomly, a fresh random subset
     python recipes/robustness.py paper                                # trains the policy first
 
 Writes robustness.csv (per fraction: rod |omega| and the net rotation rate, each normalised to
-p = 0, with their spread over episodes, and the measured share of changed actions), robustness.png
+p = 0 and above the all-random floor, with their spread over episodes, the measured share of
+changed actions, the touching fraction and the robot-rod distance), robustness.png
 (with the ``plots`` extra; the paper's points dashed) and tb/ (``robustness/*`` against 100 p)
 into the study directory. Wiring only: ``swarm_rl.studies``.
 """
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -45,6 +46,8 @@ class RobustnessConfig:
     """Swarm size of the evaluation; None = the training size."""
     eval_seed: int = 0
     """Seed of the evaluation envs and of the malfunctions."""
+    physics: Literal["reference", "experiment"] | None = None
+    """Physics preset of the evaluation; None = the one the policy was trained with."""
     study_dir: Path = Path("runs/studies/robustness")
     """Study directory."""
     train_n_agents: int = 30
@@ -105,6 +108,8 @@ def main(args: list[str] | None = None) -> list[dict]:
     options.pop("task")
     if cfg.n_agents is not None:
         options["n_agents"] = cfg.n_agents
+    if cfg.physics is not None:
+        options["physics"] = cfg.physics
 
     def make_eval_env(p: float, seed: int):
         env = make_env("rotation", **options, num_envs=min(cfg.eval_envs, cfg.episodes), seed=seed)
@@ -129,8 +134,9 @@ def main(args: list[str] | None = None) -> list[dict]:
         title=f"Robustness ({options['n_agents']} robots)", reference=(*PAPER, "paper Fig. 6C"))
     for r in rows:
         print(f"p={r['fraction']:.1f}: |omega| {r['abs_omega_mean']:.4g} -> {r['normalised']:.3f} "
-              f"+- {r['normalised_std']:.2f}, net {r['net_normalised']:.3f}, changed actions "
-              f"{r['action_changed']:.3f}")
+              f"+- {r['normalised_std']:.2f}, net {r['net_normalised']:.3f}, above random "
+              f"{r.get('above_random', float('nan')):.3f}, changed actions {r['action_changed']:.3f}, "
+              f"touching {r['touch_fraction']:.2f}, rod distance {r['rod_distance']:.1f} um")
     print(f"{cfg.study_dir}/robustness.csv" + (f", {png}" if png else " (no PNG: pip install "
                                                 "'swarm-rl[plots]')"))
     return rows

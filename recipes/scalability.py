@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -47,6 +47,8 @@ class ScalabilityConfig:
     """Envs simulated together."""
     eval_seed: int = 0
     """Seed of the evaluation envs."""
+    physics: Literal["reference", "experiment"] | None = None
+    """Physics preset of the evaluation; None = the one the policy was trained with."""
     study_dir: Path = Path("runs/studies/scalability")
     """Study directory."""
     train_n_agents: int = 30
@@ -105,6 +107,8 @@ def main(args: list[str] | None = None) -> list[dict]:
     policy, options = load_run(run, expect={"task": "rotation"})
     options = {k: v for k, v in options.items() if k not in ("task", "n_agents")}
     options["max_steps"] = cfg.max_steps
+    if cfg.physics is not None:
+        options["physics"] = cfg.physics
 
     def make_eval_env(n: int, seed: int):
         return make_env("rotation", n_agents=n, **options, num_envs=min(cfg.eval_envs, cfg.episodes),

@@ -191,7 +191,9 @@ def malfunction_sweep(policy, make_eval_env: Callable[[float, int], Any], fracti
     injects ``MalfunctionTransform``). Rows: ``fraction``; spreads over episodes of rod
     ``abs_omega`` (mean |dphi| per action) and ``net_omega`` (|net rotation| per action);
     ``normalised`` / ``net_normalised`` (over the p = 0 mean, else the first fraction's) with
-    ``_std``/``_sem`` over episodes; ``action_changed`` (measured share of robot-steps whose
+    ``_std``/``_sem`` over episodes; ``above_random`` / ``net_above_random`` (with p = 0 and 1
+    among the fractions: (x(p) - x(1)) / (x(0) - x(1)), the share above the random policy's
+    floor); ``action_changed`` (measured share of robot-steps whose
     applied action differs from the policy's: 3/4 p for uniform random actions over 4) and
     ``robots`` (present per step)."""
     from swarm_rl.evaluation import evaluate
@@ -200,7 +202,16 @@ def malfunction_sweep(policy, make_eval_env: Callable[[float, int], Any], fracti
     for p in fractions:
         result = evaluate(policy, make_eval_env(float(p), seed), episodes=episodes, max_steps=max_steps)
         rows.append({"fraction": float(p), **_episode_stats(result.episodes)})
-    return _normalise(rows, "fraction", 0.0)
+    rows = _normalise(rows, "fraction", 0.0)
+    # Above the all-random floor: p = 1 is the random policy, whose |dphi| is not 0 (random
+    # pushes and the rod's own diffusion); 0 there by construction, 1 at p = 0.
+    ends = {r["fraction"]: r for r in rows if r["fraction"] in (0.0, 1.0)}
+    for name, prefix in (("abs_omega", ""), ("net_omega", "net_")):
+        if len(ends) == 2:
+            lo, hi = ends[1.0][f"{name}_mean"], ends[0.0][f"{name}_mean"]
+            for r in rows:
+                r[f"{prefix}above_random"] = (r[f"{name}_mean"] - lo) / (hi - lo) if hi != lo else math.nan
+    return rows
 
 
 def size_sweep(policy, make_eval_env: Callable[[int, int], Any], sizes: Sequence[int], *,
