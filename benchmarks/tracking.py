@@ -162,7 +162,9 @@ def episode(args, rng):
     dt_frame = n_sub * params.dt_s
     slot_of = None
     changed = np.zeros(robots.shape[1], bool)
-    min_gap = np.full(robots.shape[1], np.inf)
+    stayed_in = np.ones(robots.shape[1], bool)
+    held = np.full(tracker.n_max, -1)  # truth robot each slot held when last seen
+    switches_apart = switches_close = 0
     seen_in_field = total_in_field = 0
     r_px = 0.5 * D_UM / CAL.um_per_px
     n_frames = args.actions * args.frames_per_action
@@ -181,9 +183,9 @@ def episode(args, rng):
                 cpu.append(time.process_time() - c0)
                 ambiguous += sum(e.kind == "ambiguous" for e in state.events)
                 truth = robots[0, :, :2]
-                d = np.hypot(truth[:, None, 0] - truth[None, :, 0], truth[:, None, 1] - truth[None, :, 1])
-                np.fill_diagonal(d, np.inf)
-                min_gap = np.minimum(min_gap, d.min(1))
+                for e in state.events:
+                    if e.kind == "freed":
+                        held[e.slot] = -1  # a freed slot may take a new robot: not a switch
                 occupied = np.flatnonzero(state.present)
                 r, c, _ = match(truth, state.robots_um[occupied, :2])
                 slots = np.full(len(truth), -1)
@@ -193,6 +195,15 @@ def episode(args, rng):
                             & (px[:, 1] < SHAPE[0] - 1 - r_px))
                 seen_in_field += int((in_field & (slots >= 0)).sum())
                 total_in_field += int(in_field.sum())
+                stayed_in &= in_field
+                holder = np.full(tracker.n_max, -1)
+                holder[slots[slots >= 0]] = np.flatnonzero(slots >= 0)
+                switch = np.flatnonzero((holder >= 0) & (held >= 0) & (holder != held))
+                if len(switch):  # a slot now holds another robot: how far apart were the two?
+                    gap = np.hypot(*(truth[holder[switch]] - truth[held[switch]]).T)
+                    switches_apart += int((gap > D_UM + D_UM / 2).sum())
+                    switches_close += int((gap <= D_UM + D_UM / 2).sum())
+                held[holder >= 0] = holder[holder >= 0]
                 if slot_of is None:
                     slot_of = slots.copy()
                 else:
@@ -200,13 +211,13 @@ def episode(args, rng):
                     fresh = slot_of < 0
                     slot_of[fresh] = slots[fresh]
                 robots, rods = step(robots, rods, actions, params, rng)
-    apart = min_gap > D_UM + D_UM / 2  # stayed apart by more than one radius
     print(f"\nMoving episode: {args.actions} actions x {args.frames_per_action} frames "
           f"({n_frames} frames, {dt_frame:.1f} s apart), experiment preset, random actions")
-    line("identity changes, robots kept > 1 radius apart", f"{int(changed[apart].sum())} of {int(apart.sum())}",
-         "0", changed[apart].sum() == 0)
-    print(f"  identity changes, all robots: {int(changed.sum())} of {len(changed)}; ambiguous-link events: "
+    line("identity swaps, robots > 1 radius apart", f"{switches_apart}", "0", switches_apart == 0)
+    print(f"  identity swaps between robots closer than that: {switches_close}; ambiguous-link events: "
           f"{ambiguous}")
+    print(f"  robots that stayed in the field: {int(stayed_in.sum())} of {len(stayed_in)}, of which "
+          f"{int(changed[stayed_in].sum())} ended in another slot than they started in")
     line("per-frame recall of robots inside the field", f"{100 * seen_in_field / total_in_field:.2f}%",
          ">= 99%", seen_in_field >= 0.99 * total_in_field)
     print(f"  tracker.update (detect + link) per frame, 1 core: median {1e3 * np.median(times):.1f} ms wall, "
@@ -223,16 +234,17 @@ def trackpy_anchor(frames, ours_pos):
     from swarm_rl.rigs.tracking import TrackingConfig, _background
 
     tp.quiet()
-    pos, times, n_truth, n_found, n_false = [], [], 0, 0, 0
+    pos, times, cpu, n_truth, n_found, n_false = [], [], [], 0, 0, 0
     feats = []
     for k, (frame, robots) in enumerate(frames):
         img = frame.astype(np.float32)
         bg = _background(img, TrackingConfig())
         absdev = np.abs(img / bg - 1.0)
         tp.locate(absdev, 13, minmass=5.0, separation=9)  # warm up
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         f = tp.locate(absdev, 13, minmass=5.0, separation=9)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         f["frame"] = k
         feats.append(f)
         xy_um = CAL.px_to_um(f[["x", "y"]].to_numpy())
@@ -241,15 +253,17 @@ def trackpy_anchor(frames, ours_pos):
         n_truth += len(robots)
         n_found += len(r)
         n_false += len(f) - len(r)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     tp.link(pd.concat(feats), search_range=6, memory=3)
     link_ms = 1e3 * (time.perf_counter() - t0) / len(frames)
+    link_cpu = 1e3 * (time.process_time() - c0) / len(frames)
     pos = np.array(pos)
     print(f"\ntrackpy {tp.__version__} anchor (locate diameter 13 px + link, same frames, |I/I0 - 1| input, 1 core):")
     print(f"  position error median / p95: {np.median(pos):.3f} / {np.percentile(pos, 95):.3f} um "
           f"(ours {np.median(ours_pos):.3f} / {np.percentile(ours_pos, 95):.3f}); recall "
           f"{100 * n_found / n_truth:.1f}%, false {n_false}; no orientation")
-    print(f"  locate {1e3 * np.median(times):.1f} ms + link {link_ms:.1f} ms per frame")
+    print(f"  locate {1e3 * np.median(times):.1f} ms wall ({1e3 * np.median(cpu):.1f} CPU) + link {link_ms:.1f} ms "
+          f"wall ({link_cpu:.1f} CPU) per frame")
 
 
 def main() -> None:
