@@ -275,7 +275,9 @@ def _unreadable(img: np.ndarray, full: float | None) -> str | None:
 
 
 class _RobotFinder:
-    """Candidates by radial-symmetry voting of edge pixels, then vectorised patch refinement."""
+    """Robots in the flattened frame ``dev`` (I / I0 - 1): matched-filter candidates, a template
+    fit of all of them at once, and deblending passes in crowds. Loops run over robots or
+    passes, never over pixels."""
 
     def __init__(self, dev: np.ndarray, r_px: float, cfg: TrackingConfig):
         self.dev, self.r, self.cfg = dev, r_px, cfg
@@ -304,9 +306,10 @@ class _RobotFinder:
         self.peak_score = s0
         return np.stack([2.0 * (xs + np.clip(dx, -1, 1)) + 0.5, 2.0 * (ys + np.clip(dy, -1, 1)) + 0.5], -1)
 
-    def _patch(self, arr: np.ndarray, cint: np.ndarray, grow: int = 0) -> np.ndarray:
+    def _patch(self, arr: np.ndarray, cint: np.ndarray) -> np.ndarray:
+        """(K, P, P) windows of arr around integer centres (edges replicated)."""
         h, w = arr.shape
-        off = np.arange(-self.pad - grow, self.pad + grow + 1)
+        off = np.arange(-self.pad, self.pad + 1)
         rows = np.clip(cint[:, 1, None, None] + off[None, :, None], 0, h - 1)
         cols = np.clip(cint[:, 0, None, None] + off[None, None, :], 0, w - 1)
         return arr[rows, cols]
@@ -468,7 +471,7 @@ class _TemplateFit:
         d = np.sqrt(self.u ** 2 + self.v ** 2)
         self.window = np.clip(r + 1.0 - d, 0.0, 1.0)
         self.template = self._generic() if template is None else template
-        self.base: np.ndarray | None = None  # when set: fit on base + own template (deblended)
+        self._own = np.zeros(0)  # amplitudes of the robots whose own template is put back (deblended)
 
     def _generic(self) -> np.ndarray:
         """A blurred disc: dark cap (+u half), slightly bright body, dark refraction ring."""
