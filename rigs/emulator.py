@@ -35,9 +35,10 @@ class EmulatorConfig:
 
     shape_px: tuple[int, int] = (1024, 1024)
     """Frame size (H, W), px."""
-    um_per_px: float = 0.684
-    """Camera scale, um per px (default: 700 um across 1024 px, holding the paper's 600 x 700 um
-    field; a robot is ~9 px across)."""
+    um_per_px: float = 0.6
+    """Camera scale, um per px (default: 614 um across 1024 px, the width of the paper's 600 x
+    700 um field; a robot is 10 px across, which the tracker follows without dropouts in
+    crowds, while at ~9 px it loses a robot near the rod now and then)."""
     centre_um: tuple[float, float] = (0.0, 0.0)
     """Where the frame's centre lies in the um frame (the task's start rod sits at the origin)."""
     frame_period_s: float = 0.3
