@@ -5,6 +5,8 @@ robots or on another physics preset; writes the metrics as JSON and CSV.
     python recipes/evaluate.py RUN --n-agents 9 --malfunction 0.2 --physics experiment
     python recipes/evaluate.py RUN --video            # also an MP4 of one episode (RUN/video-*.mp4)
     python recipes/evaluate.py RUN --video ep.mp4 --video-stride 2
+    python recipes/evaluate.py RUN --backend emulator --episodes 10 --max-steps 100   # zero-shot on the rig emulator
+    python recipes/evaluate.py RUN --backend lab/rig.toml      # on a real rig (docs/rig_config.md)
 
 Wiring only: ``swarm_rl.load_run`` + ``swarm_rl.envs.make_env`` + ``swarm_rl.evaluation`` (+
 ``swarm_rl.video`` for ``--video``).
@@ -60,6 +62,13 @@ class EvaluateConfig:
     """Actions between video frames."""
     video_fps: float = 10.0
     """Frames per second of the video."""
+    backend: str = "sim"
+    """Where the episodes run: "sim" (the simulator), "emulator" (the rig emulator: tracked
+    frames, laser spots, the experiment physics; one env) or a real rig's configuration file
+    (.toml / .json, docs/rig_config.md)."""
+    emulator_px: int = 1024
+    """Frame size (square) of the emulator's camera at 0.6 um/px ("emulator" backend); smaller
+    frames are faster and see less of the cell."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.malfunction <= 1.0:
@@ -69,6 +78,11 @@ class EvaluateConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.video_fps > 0:
             raise ValueError(f"video_fps must be > 0, got {self.video_fps}")
+        if self.backend != "sim" and self.video is not None:
+            raise ValueError("--video films the simulator; on a rig backend the live view records")
+        if self.backend not in ("sim", "emulator") and not self.backend.endswith((".toml", ".json")):
+            raise ValueError(f"backend must be 'sim', 'emulator' or a rig config file (.toml/.json), "
+                             f"got {self.backend!r}")
 
 
 def main(args: list[str] | None = None) -> dict:
@@ -96,21 +110,35 @@ def main(args: list[str] | None = None) -> dict:
             options[name] = getattr(cfg, name)
 
     def build(num_envs: int, seed: int):
-        env = make_env(task, **options, num_envs=num_envs, seed=seed)
+        if cfg.backend == "sim":
+            env = make_env(task, **options, num_envs=num_envs, seed=seed)
+        else:  # the rig runs the experiment physics (or the real one): one env
+            from swarm_rl.rigs.env import make_rig_env
+
+            rig_options = {k: v for k, v in options.items() if k != "physics"}
+            if cfg.backend == "emulator":
+                rig_options["frame_px"] = cfg.emulator_px
+            env = make_rig_env(task, **rig_options, backend=cfg.backend, seed=seed)
         if cfg.malfunction > 0:
             env = TransformedEnv(env, MalfunctionTransform(cfg.malfunction, seed=seed))
         return env
 
     env = build(min(cfg.num_envs, cfg.episodes), cfg.seed)
     run_dir = cfg.checkpoint if cfg.checkpoint.is_dir() else cfg.checkpoint.parent
-    tag = f"n{options['n_agents']}-{options.get('physics', 'reference')}-p{cfg.malfunction:g}"
+    where = options.get("physics", "reference") if cfg.backend == "sim" else Path(cfg.backend).stem
+    tag = f"n{options['n_agents']}-{where}-p{cfg.malfunction:g}"
     if "success" in options:
         tag += f"-{options['success']}"
     out = cfg.out or run_dir / f"eval-{tag}"
-    info = {"checkpoint": str(cfg.checkpoint), "task": task, "env_options": options,
+    info = {"checkpoint": str(cfg.checkpoint), "task": task, "env_options": options, "backend": cfg.backend,
             "malfunction": cfg.malfunction, "deterministic": cfg.deterministic, "seed": cfg.seed}
-    summary = evaluate_to_files(policy, env, out, episodes=cfg.episodes, max_steps=max_steps,
-                                deterministic=cfg.deterministic, info=info)
+    try:
+        summary = evaluate_to_files(policy, env, out, episodes=cfg.episodes, max_steps=max_steps,
+                                    deterministic=cfg.deterministic, info=info)
+    finally:
+        if cfg.backend != "sim":
+            env.close()  # the laser off and the rig released
+
     names = ("success", "time_to_success", "length") if task == "transport" else ()
     print(f"{out}.json: {cfg.episodes} episodes of <= {max_steps} actions: "
           + format_summary(summary, (*names, "abs_omega", "rod_distance", "torque",

@@ -472,8 +472,8 @@ def _take(td: TensorDictBase, key, shape) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------- factory
-_RIG_OPTIONS = ("emulator", "control", "spots", "clock", "tracking", "interlock", "max_step_um",
-                "keep_frames", "reset_frames", "metrics", "laser_log")
+_RIG_OPTIONS = ("emulator", "frame_px", "control", "spots", "clock", "tracking", "interlock",
+                "max_step_um", "keep_frames", "reset_frames", "metrics", "laser_log")
 
 
 def make_rig_env(task: str, *, n_agents: int, backend="emulator", seed: int | None = None,
@@ -484,7 +484,8 @@ def make_rig_env(task: str, *, n_agents: int, backend="emulator", seed: int | No
     :class:`~swarm_rl.rigs.backend.RigConfig` (or the path of its JSON/TOML file) for a real rig.
     Options: the task's config fields as for ``make_env`` (``max_steps``, ``cones``, ...), any
     ``PhysicsParams`` field (the experiment preset's physics of the emulator and of the credit
-    model), and the rig's: ``emulator`` (an ``EmulatorConfig``), ``control`` (the loop's
+    model), and the rig's: ``emulator`` (an ``EmulatorConfig``), ``frame_px`` (the default
+    emulator's square frame size, px, at its 0.6 um/px: smaller is faster), ``control`` (the loop's
     ``ControlConfig``; default: the preset's action period, the camera's field up to 600 x 700
     um), ``spots`` (the controller's ``SpotConfig``), ``clock`` ("virtual", "real" or a Clock;
     emulator only, default virtual), ``tracking`` (``TrackingConfig``), ``interlock``
@@ -501,7 +502,7 @@ def make_rig_env(task: str, *, n_agents: int, backend="emulator", seed: int | No
                                             and backend.endswith((".json", ".toml"))):
         backend = rb.RigConfig.load(backend)
     if isinstance(backend, rb.RigConfig):
-        extra = sorted(set(rig) - {"tracking", "interlock", "reset_frames"})
+        extra = sorted(set(rig) - {"tracking", "interlock", "reset_frames"})  # the rest is the file's
         if extra:
             raise ValueError(f"option(s) {extra} are set in the RigConfig of a real rig, not here")
         parts = rb.rig_parts(backend)
@@ -521,8 +522,12 @@ def _emulator_backend(template, seed, rig: dict) -> RigBackend:
 
     params = template.params
     emu_cfg = rig.pop("emulator", None)
+    frame_px = rig.pop("frame_px", None)
     if emu_cfg is None:
-        emu_cfg = EmulatorConfig(physics=params, noise=template.config.noise)
+        shape = {} if frame_px is None else {"shape_px": (frame_px, frame_px)}
+        emu_cfg = EmulatorConfig(physics=params, noise=template.config.noise, **shape)
+    elif frame_px is not None:
+        raise ValueError("give frame_px or emulator, not both (set EmulatorConfig.shape_px)")
     if not isinstance(emu_cfg, EmulatorConfig):
         raise TypeError(f"emulator must be an EmulatorConfig, got {type(emu_cfg).__name__}")
     clock = make_clock(rig.pop("clock", "virtual"))

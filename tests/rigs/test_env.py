@@ -361,3 +361,12 @@ def test_make_rig_env_refuses_unknown_backends_and_options():
         make_rig_env("multi_rod", n_agents=4, n_rods=2, group_map="teams", emulator=SMALL)
     with pytest.raises(TypeError, match="EmulatorConfig"):
         make_rig_env("rotation", n_agents=2, emulator=dataclasses.asdict(SMALL))
+
+
+def test_frame_px_sets_the_default_emulators_frames():
+    env = make_rig_env("rotation", n_agents=2, frame_px=128)
+    assert env.backend.emulator.config.shape_px == (128, 128)
+    assert env.backend.control.field_size_um == pytest.approx((76.8, 76.8))  # the camera's field
+    env.close()
+    with pytest.raises(ValueError, match="frame_px"):
+        make_rig_env("rotation", n_agents=2, frame_px=128, emulator=SMALL)
