@@ -424,6 +424,23 @@ class RigEnv(EnvBase):
             state[K.SENSE[1]] = torch.from_numpy(np.asarray(self._sense, np.float32)[None].copy())
         return TensorDict(state, batch_size=self.batch_size)
 
+    # ------------------------------------------------------------------ rendering
+    def render(self, index: int = 0, **kwargs) -> np.ndarray:
+        """RGB uint8 frame (H, W, 3) of the tracked state, drawn like the simulator's
+        (``swarm_rl.envs.render.render_frame`` and its keyword options)."""
+        from swarm_rl.envs.render import render_frame  # SIM API: the simulator's drawing
+
+        if index != 0:
+            raise IndexError(f"a rig env has one world (index 0), got {index}")
+        loop, team = self.last_loop, self._team(self._end[2])
+        return render_frame(self._robots, self._rods, target=self._target,
+                            obstacles=self._obstacles if self.task.n_obstacles else None,
+                            present=self._end[2], team=None if team is None else team[0], sense=self._sense,
+                            arena_size_um=self.backend.control.field_size_um,
+                            overridden=None if loop is None else loop.overridden | loop.intruder,
+                            rod_length_um=self.params.rod_length_um, n_beads=self.params.n_beads,
+                            **kwargs)
+
     # ------------------------------------------------------------------ life cycle
     def _require_open(self) -> None:
         if self._closed_rig:
@@ -477,7 +494,7 @@ _RIG_OPTIONS = ("emulator", "frame_px", "control", "spots", "clock", "tracking",
 
 
 def make_rig_env(task: str, *, n_agents: int, backend="emulator", seed: int | None = None,
-                 **options) -> RigEnv:
+                 num_envs: int = 1, **options) -> RigEnv:
     """A :class:`RigEnv` for ``task`` with ``n_agents`` robot slots.
 
     ``backend``: "emulator" (the virtual microscope, ``rigs.emulator``) or a
@@ -491,7 +508,11 @@ def make_rig_env(task: str, *, n_agents: int, backend="emulator", seed: int | No
     emulator only, default virtual), ``tracking`` (``TrackingConfig``), ``interlock``
     (``InterlockConfig``), ``max_step_um``, ``keep_frames``, ``reset_frames``, ``metrics``
     (write the ``("rig", ...)`` entries; default True) and ``laser_log`` (record every pattern).
+    ``num_envs`` is there for the training loop's factories: one rig is one env (1 only).
     """
+    if num_envs != 1:
+        raise ValueError(f"a rig is one env: num_envs must be 1, got {num_envs!r} (on the emulator, "
+                         f"run more rigs as collector workers instead)")
     from swarm_rl.envs.env import make_env  # SIM API (1 of 3): the spec template and the task
     from swarm_rl.rigs import backend as rb
 

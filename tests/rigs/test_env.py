@@ -100,7 +100,11 @@ def test_a_random_episode_tracks_the_true_state():
     assert len(errors) >= 12 and np.median(errors) < 0.2  # the 0.2 um tracking target
     rod_true, rod_tracked = emu.true_state().rods_um[0], td[K.RODS][0, 0].numpy()
     assert np.hypot(*(rod_true[:2] - rod_tracked[:2])) < 0.5  # 0.5 um: the rod is found less sharply
+    frame = env.render(size_px=128)  # the simulator's drawing of the tracked state
+    assert frame.shape == (128, 128, 3) and frame.dtype == np.uint8 and frame.std() > 0
     env.close()
+    with pytest.raises(ValueError, match="num_envs"):
+        small_env(num_envs=2)
 
 
 def test_rollout_with_the_random_policy_ends_at_max_steps():
