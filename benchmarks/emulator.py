@@ -75,7 +75,36 @@ def speed(args) -> None:
     print(f"  control (spots+send) {per(control):7.3f} s")
     rest = wall - per(t.physics_s + t.response_s + t.camera_s + track + control)
     print(f"  rest (perception, scoring, TensorDicts) {rest:7.3f} s")
+    cpu_split(env, frames / args.actions)
     env.close()
+
+
+def cpu_split(env, frames_per_action: float, repeats: int = 5) -> None:
+    """CPU time (this process, all threads) of each stage alone on the episode's last state,
+    scaled to one action: on a shared machine the wall-time split above is inflated by waiting."""
+    from swarm_rl.envs.physics import drive
+    from swarm_rl.rigs.tracking import detect
+
+    emu = env.backend.emulator
+    st = emu.true_state()
+    cfg = emu.config
+
+    def cpu(fn) -> float:
+        c0 = time.process_time()
+        for _ in range(repeats):
+            out = fn()
+        return (time.process_time() - c0) / repeats, out
+
+    zeros = np.zeros((1, len(st.robots_um)))
+    physics, _ = cpu(lambda: drive(st.robots_um[None], st.rods_um[None], zeros + 1.0, zeros, cfg.physics,
+                                   n_substeps=cfg.substeps_per_frame, rng=np.random.default_rng(0)))
+    camera, frame = cpu(lambda: emu.camera.render(st.robots_um[st.present], st.rods_um))
+    tracking, _ = cpu(lambda: detect(frame, emu.calibration, env.tracker.config))
+    total = (physics + camera + tracking) * frames_per_action
+    print(f"  CPU per action, each stage alone ({frames_per_action:.0f} frames): physics "
+          f"{physics * frames_per_action:.3f} s, camera {camera * frames_per_action:.3f} s, tracking "
+          f"{tracking * frames_per_action:.3f} s; sum {total:.3f} s = "
+          f"{env.backend.control.action_period_s / total:.1f}x real time")
 
 
 def _match(tracked_xy, true_xy):
