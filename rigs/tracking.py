@@ -470,6 +470,9 @@ class _TemplateFit:
         self.u, self.v = np.meshgrid(k, k, indexing="xy")  # (P, P): u along columns
         d = np.sqrt(self.u ** 2 + self.v ** 2)
         self.window = np.clip(r + 1.0 - d, 0.0, 1.0)
+        # the fit samples only the M pixels the window weighs (about half of the square)
+        self._in = np.flatnonzero(self.window.reshape(-1) > 0)
+        self.uf, self.vf = self.u.reshape(-1)[self._in], self.v.reshape(-1)[self._in]
         self.template = self._generic() if template is None else template
         self._own = np.zeros(0)  # amplitudes of the robots whose own template is put back (deblended)
 
@@ -487,29 +490,26 @@ class _TemplateFit:
         return cv2.resize(t, (n, n), interpolation=cv2.INTER_AREA).astype(np.float32)
 
     def _sample(self, c: np.ndarray, angle: np.ndarray) -> np.ndarray:
-        ca = np.cos(angle).astype(np.float32)[:, None, None]
-        sa = np.sin(angle).astype(np.float32)[:, None, None]
+        """(K, M) the frame at the window's pixels of every robot's rotated grid."""
+        ca = np.cos(angle).astype(np.float32)[:, None]
+        sa = np.sin(angle).astype(np.float32)[:, None]
         cf = c.astype(np.float32)
-        mx = cf[:, 0, None, None] + self.u * ca - self.v * sa
-        my = cf[:, 1, None, None] + self.u * sa + self.v * ca
-        k, p = len(c), self.u.shape[0]
-        out = cv2.remap(self.dev, mx.reshape(k, p * p), my.reshape(k, p * p), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE)
-        return out.reshape(k, p, p)
+        mx = cf[:, 0, None] + self.uf * ca - self.vf * sa
+        my = cf[:, 1, None] + self.uf * sa + self.vf * ca
+        return cv2.remap(self.dev, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def _own_at(self, c, angle, c0, a0, own) -> np.ndarray:
-        """The robot's removed template (placed at c0, a0) as seen from the grid at c, angle."""
-        ca, sa = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
-        x = c[:, 0, None, None] + self.u * ca - self.v * sa - c0[:, 0, None, None]
-        y = c[:, 1, None, None] + self.u * sa + self.v * ca - c0[:, 1, None, None]
-        cb, sb = np.cos(a0)[:, None, None], np.sin(a0)[:, None, None]
+        """(K, M) the robot's removed template (placed at c0, a0) as seen from the grid at c,
+        angle."""
+        ca, sa = np.cos(angle)[:, None], np.sin(angle)[:, None]
+        x = c[:, 0, None] + self.uf * ca - self.vf * sa - c0[:, 0, None]
+        y = c[:, 1, None] + self.uf * sa + self.vf * ca - c0[:, 1, None]
+        cb, sb = np.cos(a0)[:, None], np.sin(a0)[:, None]
         tu = (x * cb + y * sb + self.pad).astype(np.float32)
         tv = (-x * sb + y * cb + self.pad).astype(np.float32)
-        k, p = len(c), self.u.shape[0]
-        t = cv2.remap(self.template, tu.reshape(k, p * p), tv.reshape(k, p * p), cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).reshape(k, p, p)
+        t = cv2.remap(self.template, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         # the rendered sprite was cut by the window around its rounded centre: close enough here
-        return t * own[:, None, None].astype(np.float32)
+        return t * own[:, None].astype(np.float32)
 
     def subtract(self, img: np.ndarray, c: np.ndarray, angle: np.ndarray, amp: np.ndarray,
                  sign: float = 1.0) -> None:
@@ -548,27 +548,28 @@ class _TemplateFit:
     def fit(self, c: np.ndarray, angle: np.ndarray, iterations: int = 4, add_own: bool = False):
         """-> centres (K, 2) px, cap angles (K,), contrast relative to the template (K,),
         normalised correlation with the template inside the disc (K,)."""
-        t = self.template
-        tv, tu = np.gradient(t)
-        rot = self.v * tu - self.u * tv  # d T / d theta for a rotation of the sample grid
+        t2 = self.template
+        tv2, tu2 = np.gradient(t2)
+        rot = (self.v * tu2 - self.u * tv2).reshape(-1)[self._in]  # d T / d theta for a rotation of the grid
+        t, tu, tv = (a.reshape(-1)[self._in] for a in (t2, tu2, tv2))  # (M,) at the window's pixels
         # Jacobian columns per pixel: [T, 1, -amp T_u, -amp T_v, amp dT/dtheta]; the amp factors
         # are pulled out so that the normal equations of all robots are two matrix products
-        j = np.stack([t, np.ones_like(t), -tu, -tv, rot], -1).reshape(-1, 5).astype(np.float32)  # (P2, 5)
-        jj = (j[:, :, None] * j[:, None, :]).reshape(len(j), 25)  # (P2, 25)
+        j = np.stack([t, np.ones_like(t), -tu, -tv, rot], -1).astype(np.float32)  # (M, 5)
+        jj = (j[:, :, None] * j[:, None, :]).reshape(len(j), 25)  # (M, 25)
         c = c.astype(np.float64).copy()
         angle = angle.astype(np.float64).copy()
         k = len(c)
         amp = np.ones(k)
         robust = np.ones((k, t.size), np.float32)
-        win = self.window.reshape(-1).astype(np.float32)
-        tf = t.reshape(-1).astype(np.float32)
+        win = self.window.reshape(-1)[self._in].astype(np.float32)
+        tf = t.astype(np.float32)
         own = self._own.copy() if add_own else None
         c0, a0 = c.copy(), angle.copy()
         for it in range(iterations):
             s = self._sample(c, angle)
             if own is not None:  # the robot's own template was taken out with the others: put it back
                 s = s + self._own_at(c, angle, c0, a0, own)
-            sf = s.reshape(k, -1)
+            sf = s
             w = win[None, :] * robust
             d = np.stack([np.ones(k), np.ones(k), amp, amp, amp], -1)  # (K, 5)
             a_mat = (w @ jj).astype(np.float64).reshape(k, 5, 5) * d[:, :, None] * d[:, None, :] + 1e-9 * np.eye(5)
@@ -589,7 +590,7 @@ class _TemplateFit:
         s = self._sample(c, angle)
         if own is not None:
             s = s + self._own_at(c, angle, c0, a0, own)
-        m = self.window > 0.5
+        m = win > 0.5
         sv, tv_ = s[:, m], t[m]
         sv = sv - sv.mean(axis=1, keepdims=True)
         tv_ = tv_ - tv_.mean()
