@@ -501,7 +501,7 @@ def make_rig_env(task: str, *, n_agents: int, backend="emulator", seed: int | No
     :class:`~swarm_rl.rigs.backend.RigConfig` (or the path of its JSON/TOML file) for a real rig.
     Options: the task's config fields as for ``make_env`` (``max_steps``, ``cones``, ...), any
     ``PhysicsParams`` field (the experiment preset's physics of the emulator and of the credit
-    model), and the rig's: ``emulator`` (an ``EmulatorConfig``), ``frame_px`` (the default
+    model; ``physics`` may only be "experiment"), and the rig's: ``emulator`` (an ``EmulatorConfig``), ``frame_px`` (the default
     emulator's square frame size, px, at its 0.6 um/px: smaller is faster), ``control`` (the loop's
     ``ControlConfig``; default: the preset's action period, the camera's field up to 600 x 700
     um), ``spots`` (the controller's ``SpotConfig``), ``clock`` ("virtual", "real" or a Clock;
@@ -516,6 +516,9 @@ def make_rig_env(task: str, *, n_agents: int, backend="emulator", seed: int | No
     from swarm_rl.envs.env import make_env  # SIM API (1 of 3): the spec template and the task
     from swarm_rl.rigs import backend as rb
 
+    if options.pop("physics", "experiment") != "experiment":
+        raise ValueError("the rig's physics is the experiment's (the emulator runs the experiment "
+                         "preset): physics must be 'experiment' or left out")
     rig = {k: options.pop(k) for k in list(options) if k in _RIG_OPTIONS}
     template = make_env(task, n_agents=n_agents, num_envs=1, physics="experiment", **options)
     metrics = rig.pop("metrics", True)

@@ -363,6 +363,8 @@ def test_make_rig_env_refuses_unknown_backends_and_options():
         make_rig_env("rotation", n_agents=2, colour="blue")
     with pytest.raises(ValueError, match="group_map"):
         make_rig_env("multi_rod", n_agents=4, n_rods=2, group_map="teams", emulator=SMALL)
+    with pytest.raises(ValueError, match="experiment"):
+        make_rig_env("rotation", n_agents=2, physics="reference")
     with pytest.raises(TypeError, match="EmulatorConfig"):
         make_rig_env("rotation", n_agents=2, emulator=dataclasses.asdict(SMALL))
 
