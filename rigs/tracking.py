@@ -834,6 +834,7 @@ class Tracker:
         self._missed = np.zeros(self.n_max, np.int64)
         self._rods = np.full((self.n_rods, 3), np.nan)
         self._rod_seen = np.zeros(self.n_rods, bool)
+        self._rod_missed = np.zeros(self.n_rods, np.int64)
         self._t_s: float | None = None
 
     def update(self, frame, t_s: float) -> TrackState:
@@ -931,7 +932,8 @@ class Tracker:
             used = np.zeros(len(found), bool)
             if len(seen):
                 d = np.sqrt(((self._rods[seen, None, :2] - found[None, :, :2]) ** 2).sum(-1))
-                cost = np.where(d <= 3 * self.max_step_um, d, 1e6)
+                reach = 3 * self.max_step_um * (self._rod_missed[seen] + 1.0)  # a hidden rod moves on
+                cost = np.where(d <= reach[:, None], d, 1e6)
                 rr, cc = linear_sum_assignment(cost)
                 for r, c in zip(rr, cc):
                     if cost[r, c] >= 1e6:
@@ -946,4 +948,5 @@ class Tracker:
                 self._rods[slot] = found[c]
                 self._rod_seen[slot] = True
                 present[slot] = True
+        self._rod_missed = np.where(present, 0, self._rod_missed + self._rod_seen)
         return self._rods.copy(), present

@@ -241,3 +241,20 @@ def test_robots_packed_along_the_rod_are_found():
     assert np.hypot(*(det.rods_um[0, :2] - rod[0, :2])) < 0.3  # rod-centre bound
     without = detect(cam.render(robots, rod), CAL, TrackingConfig(deblend_passes=0))
     assert len(_match(robots, without.robots_um)[0]) < len(r)  # the passes are what finds them
+
+
+def test_hidden_rod_is_found_again_where_it_moved():
+    tracker = Tracker(CAL, n_max=2, max_step_um=1.0)
+
+    def rods(xy_phi):
+        d = _det(np.zeros((0, 2)))
+        d.rods_um = np.array([xy_phi], float)
+        d.rod_quality = np.ones(1)
+        return d
+
+    tracker.update_detections(rods([0.0, 0.0, 3.1]), 0.0)
+    for k in range(1, 4):  # hidden for three frames while it moves 2 um per frame
+        s = tracker.update_detections(_det(np.zeros((0, 2))), float(k))
+        assert not s.rod_present[0]
+    s = tracker.update_detections(rods([8.0, 0.0, 0.05]), 4.0)  # 8 um away, phi wrapped past pi
+    assert s.rod_present[0] and np.allclose(s.rods_um[0], [8.0, 0.0, np.pi + 0.05])
