@@ -331,19 +331,26 @@ class _RobotFinder:
         c_fit, cap_fit, amp, quality = c_fit[ok], cap_fit[ok], amp[ok], quality[ok]
         keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
         c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
-        residual = self.dev.copy() if cfg.deblend_passes else None
-        if residual is not None:
-            fitter.subtract(residual, c_fit, cap_fit, amp)
-        for _ in range(cfg.deblend_passes):
-            # explain away what is found; robots hidden in crowds stand out in the residual
+        if cfg.deblend_passes:
+            c_fit, cap_fit, amp, quality = self._deblend(fitter, c_fit, cap_fit, amp, quality)
+        heading = cap_fit + math.pi if cfg.cap_trails else cap_fit
+        heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
+        return np.stack([c_fit[:, 0], c_fit[:, 1], heading], -1), quality
+
+    def _deblend(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality):
+        """Explain away what is found: robots hidden in crowds stand out in the frame minus the
+        fitted templates. Each pass fits what the residual shows near crowds, then refits the
+        crowded robots on the frame minus their neighbours. -> the grown (c, cap, amp, quality)."""
+        r = self.r
+        residual = self.dev.copy()
+        fitter.subtract(residual, c_fit, cap_fit, amp)
+        for _ in range(self.cfg.deblend_passes):
             crowded = ~_isolated(c_fit, 2.2 * r)
             if not crowded.any():
                 break  # only crowds hide robots
             new = self._candidates_near(residual, c_fit[crowded])
             if len(new):
-                far = np.ones(len(new), bool)
-                if len(c_fit):
-                    far = cKDTree(c_fit).query(new, k=1)[0] > _EXCLUSION * r
+                far = cKDTree(c_fit).query(new, k=1)[0] > _EXCLUSION * r
                 new, support_new = new[far], self._support()[far]
             if len(new) == 0:
                 break
@@ -354,11 +361,8 @@ class _RobotFinder:
                 break
             n_c, n_cap, n_amp, n_q = n_c[n_ok], n_cap[n_ok], n_amp[n_ok], n_q[n_ok]
             fitter.subtract(residual, n_c, n_cap, n_amp)
-            c_fit = np.concatenate([c_fit, n_c])
-            cap_fit = np.concatenate([cap_fit, n_cap])
-            amp = np.concatenate([amp, n_amp])
-            quality = np.concatenate([quality, n_q])
-            # refit the crowded robots on the frame minus their neighbours' fitted templates
+            c_fit, cap_fit = np.concatenate([c_fit, n_c]), np.concatenate([cap_fit, n_cap])
+            amp, quality = np.concatenate([amp, n_amp]), np.concatenate([quality, n_q])
             crowded = np.flatnonzero(~_isolated(c_fit, 2.2 * r))
             if len(crowded):
                 out = fitter.fit_deblended(residual, c_fit[crowded], cap_fit[crowded], amp[crowded])
@@ -370,9 +374,7 @@ class _RobotFinder:
                 gone = np.setdiff1d(np.arange(len(c_fit)), keep)
                 fitter.subtract(residual, c_fit[gone], cap_fit[gone], amp[gone], sign=-1.0)
                 c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
-        heading = cap_fit + math.pi if cfg.cap_trails else cap_fit
-        heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
-        return np.stack([c_fit[:, 0], c_fit[:, 1], heading], -1), quality
+        return c_fit, cap_fit, amp, quality
 
     def _candidates_near(self, img: np.ndarray, xy: np.ndarray) -> np.ndarray:
         """Matched-filter candidates inside the bounding box of xy (padded), in frame px."""
