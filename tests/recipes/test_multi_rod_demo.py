@@ -1,0 +1,113 @@
+"""recipes/multi_rod_demo.py end to end on the simulator with a policy trained for the test:
+outputs (rods.csv, demo.mp4, TensorBoard), commanded senses obeyed, backends not yet wired."""
+
+import csv
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+
+
+def _recipe(name):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+def _train(run_dir, n_agents, total_steps, steps_per_batch):
+    _recipe("rotation").main(["quick", "--n-agents", str(n_agents), "--reward", "team", "--num-envs", "2",
+                              "--steps-per-batch", str(steps_per_batch), "--total-steps", str(total_steps),
+                              "--episode-length", "60", "--final-eval-episodes", "1",
+                              "--final-eval-steps", "2", "--final-eval-envs", "1", "--checkpoint-every", "0",
+                              "--render-every", "0", "--histogram-every", "0", "--no-progress",
+                              "--run-dir", str(run_dir)])
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A rotation run of 40 actions (6 robots): a real checkpoint, a policy that barely learned."""
+    return _train(tmp_path_factory.mktemp("multi_rod") / "tiny", 6, 40, 5)
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A rotation policy trained for the sense test: 20 robots, team reward, 1200 actions in all
+    (~35 s of CPU). By then it turns a rod of 25 robots by ~0.4 rad in 40 actions, always in
+    the same sense, and its mirror image the other way."""
+    return _train(tmp_path_factory.mktemp("multi_rod") / "trained", 20, 1200, 15)
+
+
+def test_demo_runs_end_to_end_and_writes_its_outputs(tiny_run, tmp_path, capsys):
+    import cv2
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "demo"
+    result = _recipe("multi_rod_demo").main([str(tiny_run), "--backend", "sim", "--directions", "+1",
+                                             "-1", "+1", "--actions", "4", "--robots-per-rod", "5",
+                                             "--video-size-px", "160", "--out", str(out)])
+    assert result.actions == 4 and len(result.rods) == 3
+    rows = list(csv.DictReader(open(out / "rods.csv")))
+    assert list(rows[0]) == ["action", "time_s", "rod", "angle_rad", "commanded"]
+    assert len(rows) == 5 * 3  # the start and 4 actions, 3 rods each
+    assert [int(r["commanded"]) for r in rows[:3]] == [1, -1, 1]
+    assert [float(r["time_s"]) for r in rows[::3]] == [0.0, 10.0, 20.0, 30.0, 40.0]  # 10 s lab actions
+    last = {int(r["rod"]): float(r["angle_rad"]) for r in rows[-3:]}
+    assert [last[r] for r in range(3)] == pytest.approx([rod.turned_rad for rod in result.rods])
+    video = cv2.VideoCapture(str(out / "demo.mp4"))
+    assert video.isOpened() and int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    ok, frame = video.read()
+    assert ok and frame.shape == (160, 160, 3)
+    events = EventAccumulator(str(out / "tb"))
+    events.Reload()
+    angles = events.Scalars("demo/rod1/angle_rad")
+    assert [e.step for e in angles] == [0, 1, 2, 3, 4]
+    assert angles[-1].value == pytest.approx(result.rods[1].turned_rad, abs=1e-6)  # float32 events
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["commanded"] for r in summary["rods"]] == [1, -1, 1]
+    text = capsys.readouterr().out
+    assert text.count("rod ") >= 3 and "commanded -1" in text and "mean |omega|" in text
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        _recipe("multi_rod_demo").main([str(tiny_run), "--actions", "1", "--out", str(out)])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("directions", [("+1", "-1"), ("-1", "+1")])
+def test_two_rods_commanded_opposite_senses_turn_in_opposite_senses(trained_run, tmp_path, directions):
+    # window and dead band scaled to this slow policy (~0.01 rad per action)
+    result = _recipe("multi_rod_demo").main(
+        [str(trained_run), "--directions", *directions, "--actions", "40", "--robots-per-rod", "25",
+         "--sense.window", "4", "--sense.threshold-rad", "0.03", "--seed", "2", "--no-video",
+         "--out", str(tmp_path / "demo")])
+    turned = np.array([rod.turned_rad for rod in result.rods])
+    commanded = np.array([int(d) for d in directions])
+    assert (np.sign(turned) == commanded).all(), f"turned {turned} for commanded {commanded}"
+    # the policy prefers one sense, so exactly one of the two teams had to switch to its mirror
+    assert sorted(rod.switches > 0 for rod in result.rods) == [False, True]
+
+
+def test_emulator_and_rig_backends_fail_clearly_until_they_exist(tiny_run, tmp_path):
+    demo = _recipe("multi_rod_demo")
+    with pytest.raises(NotImplementedError, match="swarm_rl.rigs.emulator"):
+        demo.main([str(tiny_run), "--backend", "emulator", "--out", str(tmp_path / "a")])
+    with pytest.raises(ValueError, match="--rig-config"):
+        demo.main([str(tiny_run), "--backend", "rig", "--out", str(tmp_path / "b")])
+    with pytest.raises(NotImplementedError, match="RigEnv"):
+        demo.main([str(tiny_run), "--backend", "rig", "--rig-config", str(tmp_path / "rig.toml"),
+                   "--out", str(tmp_path / "c")])
+
+
+@pytest.mark.parametrize("args, message", [(["--directions", "+1", "2"], "directions must be +1 or -1"),
+                                           (["--directions", "+1", "-1", "--team-sizes", "5"], "team_sizes must be 2"),
+                                           (["--teams.assign", "explicit"], "needs explicit")])
+def test_bad_settings_are_refused(tiny_run, args, message, capsys):
+    with pytest.raises(SystemExit):  # tyro reports the config's ValueError and exits
+        _recipe("multi_rod_demo").main([str(tiny_run), *args])
+    assert message in " ".join(capsys.readouterr().err.split())
