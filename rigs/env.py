@@ -223,9 +223,16 @@ class RigEnv(EnvBase):
         return None
 
     def _frames(self, loop: ActionLoop, first):
-        """Frames for ``run_action``: the last step's end frame (the one the policy saw), then
-        live ones; records per frame what the loop drove and how long control took."""
-        self._record(first, events=False)  # its events were counted by the step that saw it
+        """Frames for ``run_action``: the last step's end frame (the one the policy saw) if it
+        is at most a tracking period old on the clock, else a fresh one; then live ones.
+        Records per frame what the loop drove and how long control took."""
+        if self.clock.now_s() - first[0] <= self.backend.interlock.tracking_period_s:
+            self._record(first, events=False)  # its events were counted by the step that saw it
+        else:  # the policy (or the operator) took long: do not start the action on stale poses
+            first = self._next_tracked()
+            if first is None:
+                return
+            self._record(first)
         yield first[:3]
         while True:
             self._after_send(loop)
@@ -569,7 +576,9 @@ def _emulator_backend(template, seed, rig: dict) -> RigBackend:
     driver = MemoryDriver(clock)
     outer = RecordingDriver(log_path, clock, inner=driver) if log_path else driver
     emulator = Emulator(emu_cfg, seed, clock=clock, driver=driver)
-    interlock = rig.pop("interlock", None) or InterlockConfig(tracking_period_s=emu_cfg.frame_period_s)
+    real_time = not hasattr(clock, "advance")  # a VirtualClock moves only when told
+    interlock = rig.pop("interlock", None) or InterlockConfig(tracking_period_s=emu_cfg.frame_period_s,
+                                                              watchdog_thread=real_time)
     tracking = rig.pop("tracking", None) or TrackingConfig(cap_trails=emu_cfg.spots.cap_trails)
     return RigBackend(source=emulator, driver=outer, calibration=emulator.calibration, clock=clock,
                       control=control, interlock=interlock, tracking=tracking, emulator=emulator, **rig)

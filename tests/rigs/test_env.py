@@ -376,3 +376,20 @@ def test_frame_px_sets_the_default_emulators_frames():
     env.close()
     with pytest.raises(ValueError, match="frame_px"):
         make_rig_env("rotation", n_agents=2, frame_px=128, emulator=SMALL)
+
+
+@pytest.mark.slow
+def test_the_same_loop_runs_in_real_time_on_the_real_clock():
+    import time
+
+    cfg = dataclasses.replace(SMALL, frame_period_s=0.1)  # 10 Hz frames, 0.8 s actions: ~1 s real
+    env = make_rig_env("rotation", n_agents=3, seed=0, emulator=cfg, clock="real", n_substeps=40,
+                       max_steps=2)
+    td = env.reset()
+    t0 = time.monotonic()
+    td = act(env, td, [1, 1, 1])
+    wall = time.monotonic() - t0
+    assert 0.8 <= wall < 3.0  # real time; 3 s: a loaded machine's slack
+    assert float(td[RIG, "frame_rate_hz"]) == pytest.approx(10.0, rel=0.05)  # ticks on the real clock
+    assert env.driver.last_pattern.is_off
+    env.close()
