@@ -74,6 +74,10 @@ class DemoVideo:
                              rod_length_um=self.rod_length_um, n_beads=self.n_beads,
                              size_px=self.size_px, extent_um=self._extent, center_um=self._center)
         frame = np.minimum(frame, self._trails(team))  # trajectories under the drawing
+        ring = max(3, round(3.0 * self._scale) + 2)  # team colour ring: the dark caps hide the body tint
+        for i in np.flatnonzero(state.present):
+            cv2.circle(frame, tuple(int(v) for v in self._px(state.robots[i, :2])), ring,
+                       _TEAM_COLOURS[int(team[i]) % len(_TEAM_COLOURS)], 1, cv2.LINE_AA)
         for r in range(len(state.rods)):
             self._rod_overlay(frame, r, state.rods[r], float(angle_rad[r]), int(commanded[r]),
                               bool(mirrored[r]))
