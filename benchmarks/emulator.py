@@ -69,7 +69,8 @@ def speed(args) -> None:
           f"{args.actions} actions (median of wall {np.median(walls):.2f} s)")
     print(f"  wall per action      {wall:7.3f} s  ({period / wall:5.1f}x real time); CPU time of the "
           f"process {np.mean(cpus):.3f} s (all threads)")
-    print(f"  physics (response)   {per(t.physics_s + t.response_s):7.3f} s  ({per(t.response_s):.3f} s spot response)")
+    print(f"  physics (response)   {per(t.physics_s + t.response_s):7.3f} s  "
+          f"({per(t.response_s):.3f} s spot response)")
     print(f"  camera               {per(t.camera_s):7.3f} s")
     print(f"  tracking             {per(track):7.3f} s")
     print(f"  control (spots+send) {per(control):7.3f} s")
@@ -124,8 +125,8 @@ def _true_td(env, td, truth, present):
     td[K.ROBOTS] = torch.from_numpy(robots[None])
     td[K.RODS] = torch.from_numpy(truth.rods_um[None].copy())
     cfg = env.config
-    _, touch, dist = observe(robots[None], truth.rods_um[None], cones=cfg.cones, cone_angle=cfg.cone_angle_rad,
-                             present=present[None], return_distance=True)
+    _, touch, dist = observe(robots[None], truth.rods_um[None], cones=cfg.cones,
+                             cone_angle=cfg.cone_angle_rad, present=present[None], return_distance=True)
     td[K.AGENTS, K.TOUCH] = torch.from_numpy(touch)
     td[K.AGENTS, K.ROD_DISTANCE] = torch.from_numpy(dist.astype(np.float32))
     return td
@@ -168,12 +169,14 @@ def accuracy_and_credit(args) -> None:
           f"{np.percentile(pos_err, 95):.3f} um, max {pos_err.max():.3f} um")
     print(f"  heading error median {np.degrees(np.median(ang_err)):.2f} deg, 95th percentile "
           f"{np.degrees(np.percentile(ang_err, 95)):.2f} deg")
-    for name, a, b in (("touch candidates (default)", c_tr, c_true), ("all candidates", c_tr_all, c_true_all)):
+    for name, a, b in (("touch candidates (default)", c_tr, c_true),
+                       ("all candidates", c_tr_all, c_true_all)):
         a, b = np.array(a), np.array(b)
         nonzero = (a != 0) | (b != 0)
         r = np.corrcoef(a[nonzero], b[nonzero])[0, 1] if nonzero.sum() > 2 else float("nan")
         print(f"credit from tracked vs true states, {name}: Pearson r = {r:.4f} over {nonzero.sum()} "
-              f"nonzero robot-steps of {len(a)} (mean |c| tracked {np.abs(a).mean():.4f}, true {np.abs(b).mean():.4f})")
+              f"nonzero robot-steps of {len(a)} (mean |c| tracked {np.abs(a).mean():.4f}, "
+              f"true {np.abs(b).mean():.4f})")
 
 
 def zero_shot(args) -> None:

@@ -5,7 +5,7 @@ robots or on another physics preset; writes the metrics as JSON and CSV.
     python recipes/evaluate.py RUN --n-agents 9 --malfunction 0.2 --physics experiment
     python recipes/evaluate.py RUN --video            # also an MP4 of one episode (RUN/video-*.mp4)
     python recipes/evaluate.py RUN --video ep.mp4 --video-stride 2
-    python recipes/evaluate.py RUN --backend emulator --episodes 10 --max-steps 100   # zero-shot on the rig emulator
+    python recipes/evaluate.py RUN --backend emulator --max-steps 100   # zero-shot on the rig emulator
     python recipes/evaluate.py RUN --backend lab/rig.toml      # on a real rig (docs/rig_config.md)
 
 Wiring only: ``swarm_rl.load_run`` + ``swarm_rl.envs.make_env`` + ``swarm_rl.evaluation`` (+

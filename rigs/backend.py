@@ -166,7 +166,8 @@ class RigConfig:
         try:
             data = tomllib.loads(raw.decode()) if path.endswith(".toml") else json.loads(raw)
         except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{path}: not a valid {'TOML' if path.endswith('.toml') else 'JSON'} file: {err}") from None
+            kind = "TOML" if path.endswith(".toml") else "JSON"
+            raise ValueError(f"{path}: not a valid {kind} file: {err}") from None
         base = os.path.dirname(os.path.abspath(path))
         for key in ("calibration_file", "device_transform_file", "laser_log"):
             if isinstance(data.get(key), str) and not os.path.isabs(data[key]):

@@ -160,7 +160,8 @@ class Emulator:
         self.clock = clock
         self.driver = driver if driver is not None else MemoryDriver(clock)
         if not hasattr(self.driver, "last_pattern"):
-            raise TypeError(f"driver must have a last_pattern (a LaserDriver), got {type(self.driver).__name__}")
+            raise TypeError(f"driver must have a last_pattern (a LaserDriver), got "
+                            f"{type(self.driver).__name__}")
         seq = np.random.SeedSequence(seed)
         physics_seq, camera_seq = seq.spawn(2)
         self._rng = np.random.default_rng(physics_seq)
@@ -187,7 +188,8 @@ class Emulator:
         obstacles = _array("obstacles_um", np.zeros((0, 2)) if obstacles_um is None else obstacles_um, 2)
         present = np.ones(len(robots), bool) if present is None else np.asarray(present)
         if present.shape != (len(robots),) or present.dtype != np.bool_:
-            raise ValueError(f"present must be a ({len(robots)},) bool mask, got {present.dtype} {present.shape}")
+            raise ValueError(f"present must be a ({len(robots)},) bool mask, got {present.dtype} "
+                             f"{present.shape}")
         self._robots, self._rods, self._obstacles = robots, rods, obstacles
         self._present = present.copy()
         self._t_s = max(self._t_s, float(self.clock.now_s()))
@@ -214,7 +216,8 @@ class Emulator:
         """Integrate ``dt_s`` seconds (a whole number of substeps) under the pattern in force now."""
         n_sub = int(round(dt_s / self.config.physics.dt_s))
         if n_sub < 1 or abs(n_sub * self.config.physics.dt_s - dt_s) > 1e-6 * dt_s:
-            raise ValueError(f"dt_s = {dt_s} must be a whole number >= 1 of {self.config.physics.dt_s} s substeps")
+            raise ValueError(f"dt_s = {dt_s} must be a whole number >= 1 of "
+                             f"{self.config.physics.dt_s} s substeps")
         self.physics_time_s += n_sub * self.config.physics.dt_s
         if len(self._robots) == 0 and len(self._rods) == 0:
             return

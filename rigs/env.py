@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 from swarm_rl import keys as K
 from swarm_rl.rigs.calibration import Calibration
 from swarm_rl.rigs.clock import Clock
-from swarm_rl.rigs.control import NO_SPOTS, STATIONARY, ActionLoop, ControlConfig, run_action
+from swarm_rl.rigs.control import STATIONARY, ActionLoop, ControlConfig, run_action
 from swarm_rl.rigs.safety import Interlock, InterlockConfig, WatchdogTimeout
 from swarm_rl.rigs.spots import N_ACTIONS
 from swarm_rl.rigs.tracking import Tracker, TrackingConfig, detect
@@ -356,7 +356,8 @@ class RigEnv(EnvBase):
             raise KeyError(f"RigEnv.step needs {(K.AGENTS, K.ACTION)}")
         actions = value.detach().cpu().numpy().reshape(-1)
         if actions.shape != (self.n_agents,) or not np.issubdtype(actions.dtype, np.integer):
-            raise ValueError(f"actions must be {self.n_agents} integers, got {value.dtype} {tuple(value.shape)}")
+            raise ValueError(f"actions must be {self.n_agents} integers, got {value.dtype} "
+                             f"{tuple(value.shape)}")
         if ((actions < 0) | (actions >= N_ACTIONS)).any():
             raise ValueError(f"actions must be in 0..{N_ACTIONS - 1}, got {np.unique(actions).tolist()}")
         return actions.astype(np.int64)
@@ -389,7 +390,8 @@ class RigEnv(EnvBase):
             obs = np.concatenate([obs, self._sense[team[0], None][None].astype(np.float32)], -1)
         present = self._present
         robot_perf = perf[None] if team is None else perf[team]  # (1, 1 | N)
-        reward = torch.from_numpy(((cfg.reward_scale * robot_perf) * present[None]).astype(np.float32)[..., None])
+        reward = (cfg.reward_scale * robot_perf) * present[None]  # (1, N)
+        reward = torch.from_numpy(reward.astype(np.float32)[..., None])
         terminated = np.array([[success]])
         out = {"done": torch.from_numpy(terminated | truncated), "terminated": torch.from_numpy(terminated),
                "truncated": torch.from_numpy(np.array([[truncated]])),
@@ -408,7 +410,8 @@ class RigEnv(EnvBase):
             agents[K.TEAM] = torch.from_numpy(team.copy())
         out[K.AGENTS] = TensorDict(agents, batch_size=(1, self.n_agents))
         if self.metrics:
-            overrides = 0 if self.last_loop is None else int((self.last_loop.overridden | self.last_loop.intruder).sum())
+            loop = self.last_loop
+            overrides = 0 if loop is None else int((loop.overridden | loop.intruder).sum())
             out[RIG] = TensorDict(self._stats.as_tensors(overrides), batch_size=(1,))
         return TensorDict(out, batch_size=self.batch_size)
 
@@ -508,7 +511,8 @@ def make_rig_env(task: str, *, n_agents: int, backend="emulator", seed: int | No
     :class:`~swarm_rl.rigs.backend.RigConfig` (or the path of its JSON/TOML file) for a real rig.
     Options: the task's config fields as for ``make_env`` (``max_steps``, ``cones``, ...), any
     ``PhysicsParams`` field (the experiment preset's physics of the emulator and of the credit
-    model; ``physics`` may only be "experiment"), and the rig's: ``emulator`` (an ``EmulatorConfig``), ``frame_px`` (the default
+    model; ``physics`` may only be "experiment"), and the rig's: ``emulator`` (an
+    ``EmulatorConfig``), ``frame_px`` (the default
     emulator's square frame size, px, at its 0.6 um/px: smaller is faster), ``control`` (the loop's
     ``ControlConfig``; default: the preset's action period, the camera's field up to 600 x 700
     um), ``spots`` (the controller's ``SpotConfig``), ``clock`` ("virtual", "real" or a Clock;
