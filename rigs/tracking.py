@@ -211,7 +211,8 @@ def detect(frame, calibration: Calibration, config: TrackingConfig | None = None
     h, w = img.shape
     if min(h, w) < 4 * r_px:
         raise ValueError(f"frame {img.shape} is smaller than two robot diameters ({4 * r_px:.0f} px)")
-    unreadable = _unreadable(img, full)
+    lo_hi = cv2.minMaxLoc(img)[:2]
+    unreadable = _unreadable(img, full, lo_hi)
     if unreadable:
         return _warn_all(Detections.empty((unreadable,)))
     bg = _background(img, cfg)
@@ -222,7 +223,8 @@ def detect(frame, calibration: Calibration, config: TrackingConfig | None = None
     dev -= np.float32(1.0)
     messages: list[str] = []
     if full is not None:
-        sat = float(np.count_nonzero(frame == int(full))) / frame.size
+        sat = (float(np.count_nonzero(frame == int(full))) / frame.size
+               if lo_hi[1] >= full else 0.0)
         if sat > 0.01:
             messages.append(f"{100 * sat:.1f}% of the pixels are saturated: lower the exposure")
     finder = _RobotFinder(dev, r_px, cfg)
@@ -258,8 +260,8 @@ def _warn_all(det: Detections) -> Detections:
     return det
 
 
-def _unreadable(img: np.ndarray, full: float | None) -> str | None:
-    lo, hi, _, _ = cv2.minMaxLoc(img)
+def _unreadable(img: np.ndarray, full: float | None, lo_hi: tuple[float, float] | None = None) -> str | None:
+    lo, hi = cv2.minMaxLoc(img)[:2] if lo_hi is None else lo_hi
     med = float(np.median(img[::7, ::7]))
     if full is not None and med <= 0.01 * full:
         return f"black frame (median {med:g} of {full:g}): no detections (light off or shutter closed?)"
@@ -295,7 +297,9 @@ class _RobotFinder:
         cs = cv2.filter2D(half, -1, ks, borderType=cv2.BORDER_REPLICATE)
         score = (c0 + cv2.magnitude(cc, cs)) * np.float32(1.0 / ideal)
         peak = cv2.dilate(score, np.ones((3, 3), np.uint8))
-        ys, xs = np.nonzero((score >= peak) & (score >= self.cfg.min_score))
+        peak = cv2.compare(score, peak, cv2.CMP_GE)
+        peak &= cv2.compare(score, self.cfg.min_score, cv2.CMP_GE)
+        ys, xs = np.nonzero(peak)
         hh, ww = score.shape
         ym, yp = np.clip(ys - 1, 0, hh - 1), np.clip(ys + 1, 0, hh - 1)
         xm, xp = np.clip(xs - 1, 0, ww - 1), np.clip(xs + 1, 0, ww - 1)
@@ -309,10 +313,16 @@ class _RobotFinder:
     def _patch(self, arr: np.ndarray, cint: np.ndarray) -> np.ndarray:
         """(K, P, P) windows of arr around integer centres (edges replicated)."""
         h, w = arr.shape
-        off = np.arange(-self.pad, self.pad + 1)
+        pad = self.pad
+        x, y = cint[:, 0], cint[:, 1]
+        inner = (x >= pad) & (x < w - pad) & (y >= pad) & (y < h - pad)
+        if inner.all():  # windows wholly inside: read them through a strided view, no index arrays
+            return np.lib.stride_tricks.sliding_window_view(arr, (2 * pad + 1, 2 * pad + 1))[y - pad, x - pad]
+        off = np.arange(-pad, pad + 1)
         rows = np.clip(cint[:, 1, None, None] + off[None, :, None], 0, h - 1)
         cols = np.clip(cint[:, 0, None, None] + off[None, None, :], 0, w - 1)
-        return arr[rows, cols]
+        out = arr[rows, cols]
+        return out
 
     def find(self) -> tuple[np.ndarray, np.ndarray]:
         """-> (K, 3) x_px, y_px, heading angle in the image (rad); (K,) quality."""
@@ -321,14 +331,19 @@ class _RobotFinder:
         if len(cand) == 0:
             return np.zeros((0, 3)), np.zeros(0)
         support = self._support()
-        cap_angle = self._cap_guess(self.dev, cand)
         fitter = _TemplateFit(self.dev, r, self.pad)
-        c_fit, cap_fit, amp, ncc = fitter.fit(cand, cap_angle, iterations=2)
-        hopeful = ncc >= cfg.min_match - 0.25  # two steps tell most non-robots apart: drop them early
-        cand, support = cand[hopeful], support[hopeful]
-        c_fit, cap_fit, amp, ncc = fitter.fit(c_fit[hopeful], cap_fit[hopeful], iterations=2)
-        ok, quality = self._accept(c_fit, cap_fit, amp, ncc, cand, support)
-        c_fit, cap_fit, amp, quality = c_fit[ok], cap_fit[ok], amp[ok], quality[ok]
+        # two rounds: the candidates that are the strongest peak within the exclusion distance,
+        # then the others that are not next to a robot found in the first round (most of those
+        # are peaks on the outline of a robot found already: fitting them finds nothing)
+        first = _strongest(cand, self.peak_score, _EXCLUSION * r)
+        c_fit, cap_fit, amp, quality = self._fit_accept(fitter, cand[first], support[first])
+        rest = np.flatnonzero(~first)
+        if len(rest) and len(c_fit):
+            rest = rest[cKDTree(c_fit).query(cand[rest], k=1)[0] > _OUTLINE * r]
+        if len(rest):
+            more = self._fit_accept(fitter, cand[rest], support[rest])
+            c_fit, cap_fit, amp, quality = (np.concatenate([a, b]) for a, b in
+                                            zip((c_fit, cap_fit, amp, quality), more))
         keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
         c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
         if cfg.deblend_passes:
@@ -337,6 +352,19 @@ class _RobotFinder:
         heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
         return np.stack([c_fit[:, 0], c_fit[:, 1], heading], -1), quality
 
+    def _fit_accept(self, fitter: "_TemplateFit", cand: np.ndarray, support: np.ndarray):
+        """Fit candidates (C, 2) px on the frame -> the accepted ones' (c, cap, amp, quality)."""
+        if len(cand) == 0:
+            return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0)
+        cap_angle = self._cap_guess(self.dev, cand)
+        c_fit, cap_fit, amp, ncc = fitter.fit(cand, cap_angle, iterations=2)
+        hopeful = ncc >= self.cfg.min_match - 0.25  # two steps tell most non-robots apart: drop them early
+        cand, support = cand[hopeful], support[hopeful]
+        c_fit, cap_fit, amp, ncc = fitter.fit(c_fit[hopeful], cap_fit[hopeful], iterations=2,
+                                              sample=fitter.last_sample[hopeful])
+        ok, quality = self._accept(c_fit, cap_fit, amp, ncc, cand, support)
+        return c_fit[ok], cap_fit[ok], amp[ok], quality[ok]
+
     def _deblend(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality):
         """Explain away what is found: robots hidden in crowds stand out in the frame minus the
         fitted templates. Each pass fits what the residual shows near crowds, then refits the
@@ -344,13 +372,17 @@ class _RobotFinder:
         r = self.r
         residual = self.dev.copy()
         fitter.subtract(residual, c_fit, cap_fit, amp)
+        focus = np.ones(len(c_fit), bool)  # where the residual changed since the last search
         for _ in range(self.cfg.deblend_passes):
             crowded = ~_isolated(c_fit, 2.2 * r)
-            if not crowded.any():
+            if not (crowded & focus).any():
                 break  # only crowds hide robots
-            new = self._candidates_near(residual, c_fit[crowded])
+            new = self._candidates_near(residual, c_fit[crowded & focus])
             if len(new):
-                far = cKDTree(c_fit).query(new, k=1)[0] > _EXCLUSION * r
+                tree = cKDTree(c_fit)
+                far = tree.query(new, k=1)[0] > _EXCLUSION * r
+                if not focus.all():  # a later pass: the residual changed next to the last pass's robots only
+                    far &= cKDTree(c_fit[focus]).query(new, k=1)[0] < _REVEAL * r
                 new, support_new = new[far], self._support()[far]
             if len(new) == 0:
                 break
@@ -363,17 +395,20 @@ class _RobotFinder:
             fitter.subtract(residual, n_c, n_cap, n_amp)
             c_fit, cap_fit = np.concatenate([c_fit, n_c]), np.concatenate([cap_fit, n_cap])
             amp, quality = np.concatenate([amp, n_amp]), np.concatenate([quality, n_q])
+            focus = np.r_[np.zeros(len(c_fit) - len(n_c), bool), np.ones(len(n_c), bool)]
             crowded = np.flatnonzero(~_isolated(c_fit, 2.2 * r))
             if len(crowded):
                 out = fitter.fit_deblended(residual, c_fit[crowded], cap_fit[crowded], amp[crowded])
-                fitter.subtract(residual, c_fit[crowded], cap_fit[crowded], amp[crowded], sign=-1.0)
+                # take the old templates out and the refitted ones in, in one go
+                fitter.subtract(residual, np.r_[c_fit[crowded], out[0]], np.r_[cap_fit[crowded], out[1]],
+                                np.r_[-amp[crowded], out[2]])
                 c_fit[crowded], cap_fit[crowded], amp[crowded] = out[0], out[1], out[2]
-                fitter.subtract(residual, c_fit[crowded], cap_fit[crowded], amp[crowded])
             keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
             if len(keep) < len(c_fit):
                 gone = np.setdiff1d(np.arange(len(c_fit)), keep)
                 fitter.subtract(residual, c_fit[gone], cap_fit[gone], amp[gone], sign=-1.0)
                 c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
+                focus = focus[keep]
         return c_fit, cap_fit, amp, quality
 
     def _candidates_near(self, img: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -452,6 +487,8 @@ def _steerable_kernels(r: float):
 
 
 _EXCLUSION = 1.5  # two robots are never closer than this many radii (they would overlap)
+_REVEAL = 3.5  # a robot taken out of the residual reveals what it hid within this many radii
+_OUTLINE = 1.2  # matched-filter peaks this close to a robot's centre (radii) are on its outline
 
 
 def _isolated(c: np.ndarray, dist: float) -> np.ndarray:
@@ -462,34 +499,67 @@ def _isolated(c: np.ndarray, dist: float) -> np.ndarray:
     return d[:, 1] > dist
 
 
+@functools.lru_cache(maxsize=8)
+def _fit_grid(r: float, pad: int):
+    """The fit's fixed arrays for robots of radius r px in (P, P) windows, P = 2 pad + 1 (read-only):
+    u, v (P, P) px offsets (u along columns); window (P, P) weights; in (M,) flat indices of the
+    pixels the window weighs (about half of the square); uf, vf (M,) their offsets; the generic
+    template (P, P) (a blurred disc: dark cap on the +u half, slightly bright body, dark refraction
+    ring); and that template's Jacobian terms (see :func:`_fit_jacobian`)."""
+    k = np.arange(-pad, pad + 1, dtype=np.float32)
+    u, v = np.meshgrid(k, k, indexing="xy")
+    d = np.sqrt(u ** 2 + v ** 2)
+    window = np.clip(r + 1.0 - d, 0.0, 1.0)
+    inside_w = np.flatnonzero(window.reshape(-1) > 0)
+    uf, vf = u.reshape(-1)[inside_w], v.reshape(-1)[inside_w]
+    up = 4
+    ku = (np.arange(-pad * up - up // 2, pad * up + up // 2 + 1) / up).astype(np.float32)
+    uu, vv = np.meshgrid(ku, ku, indexing="xy")
+    dd = np.sqrt(uu * uu + vv * vv)
+    inside = np.clip((r - dd) * up + 0.5, 0, 1)
+    cap = np.clip(0.5 + uu * up, 0, 1)
+    t = inside * (-0.6 * cap + 0.2 * (1 - cap) - 0.3 * np.exp(-0.5 * ((dd - r + 0.9) / 0.6) ** 2))
+    t = cv2.GaussianBlur(t, (0, 0), 1.0 * up)
+    n = 2 * pad + 1
+    template = cv2.resize(t, (n, n), interpolation=cv2.INTER_AREA).astype(np.float32)
+    out = (u, v, window, inside_w, uf, vf, template)
+    for arr in out:
+        arr.setflags(write=False)
+    return out + (_fit_jacobian(template, u, v, inside_w, window),)
+
+
+def _fit_jacobian(template, u, v, inside_w, window):
+    """(t, j, jj, win, ncc_mask, tc) of a (P, P) template at the window's M pixels: the template
+    t (M,), the Jacobian columns j (M, 5) [T, 1, -T_u, -T_v, dT/dtheta] (the amplitude factors are
+    pulled out), their products jj (M, 25), the window's weights win (M,), the pixels the
+    normalised correlation uses (M,) bool and the template there minus its mean."""
+    tv2, tu2 = np.gradient(template)
+    rot = (v * tu2 - u * tv2).reshape(-1)[inside_w]  # d T / d theta for a rotation of the grid
+    t, tu, tv = (a.reshape(-1)[inside_w] for a in (template, tu2, tv2))
+    j = np.stack([t, np.ones_like(t), -tu, -tv, rot], -1).astype(np.float32)
+    jj = (j[:, :, None] * j[:, None, :]).reshape(len(j), 25)
+    win = window.reshape(-1)[inside_w].astype(np.float32)
+    m = win > 0.5
+    tc = t[m] - t[m].mean()
+    out = (t, j, jj, win, m, tc)
+    for arr in out:
+        arr.setflags(write=False)
+    return out
+
+
 class _TemplateFit:
     """Gauss-Newton fit of a robot template (in the robot's frame: cap along +u) to every
     candidate at once: centre, cap angle, contrast and offset; robust to neighbours' pixels."""
 
     def __init__(self, dev: np.ndarray, r: float, pad: int, template: np.ndarray | None = None):
         self.dev, self.r, self.pad = dev, r, pad
-        k = np.arange(-pad, pad + 1, dtype=np.float32)
-        self.u, self.v = np.meshgrid(k, k, indexing="xy")  # (P, P): u along columns
-        d = np.sqrt(self.u ** 2 + self.v ** 2)
-        self.window = np.clip(r + 1.0 - d, 0.0, 1.0)
-        # the fit samples only the M pixels the window weighs (about half of the square)
-        self._in = np.flatnonzero(self.window.reshape(-1) > 0)
-        self.uf, self.vf = self.u.reshape(-1)[self._in], self.v.reshape(-1)[self._in]
-        self.template = self._generic() if template is None else template
+        grid = _fit_grid(float(r), int(pad))
+        self.u, self.v, self.window, self._in, self.uf, self.vf = grid[:6]
+        self.template = grid[6] if template is None else template
+        # the template's terms of the normal equations: shared while the template is the generic one
+        self._jac = grid[7] if template is None or template is grid[6] else _fit_jacobian(
+            self.template, self.u, self.v, self._in, self.window)
         self._own = np.zeros(0)  # amplitudes of the robots whose own template is put back (deblended)
-
-    def _generic(self) -> np.ndarray:
-        """A blurred disc: dark cap (+u half), slightly bright body, dark refraction ring."""
-        up = 4
-        k = (np.arange(-self.pad * up - up // 2, self.pad * up + up // 2 + 1) / up).astype(np.float32)
-        u, v = np.meshgrid(k, k, indexing="xy")
-        d = np.sqrt(u * u + v * v)
-        inside = np.clip((self.r - d) * up + 0.5, 0, 1)
-        cap = np.clip(0.5 + u * up, 0, 1)
-        t = inside * (-0.6 * cap + 0.2 * (1 - cap) - 0.3 * np.exp(-0.5 * ((d - self.r + 0.9) / 0.6) ** 2))
-        t = cv2.GaussianBlur(t, (0, 0), 1.0 * up)
-        n = 2 * self.pad + 1
-        return cv2.resize(t, (n, n), interpolation=cv2.INTER_AREA).astype(np.float32)
 
     def _sample(self, c: np.ndarray, angle: np.ndarray) -> np.ndarray:
         """(K, M) the frame at the window's pixels of every robot's rotated grid."""
@@ -547,28 +617,22 @@ class _TemplateFit:
         finally:
             self.dev = saved
 
-    def fit(self, c: np.ndarray, angle: np.ndarray, iterations: int = 4, add_own: bool = False):
+    def fit(self, c: np.ndarray, angle: np.ndarray, iterations: int = 4, add_own: bool = False,
+            sample: np.ndarray | None = None):
         """-> centres (K, 2) px, cap angles (K,), contrast relative to the template (K,),
-        normalised correlation with the template inside the disc (K,)."""
-        t2 = self.template
-        tv2, tu2 = np.gradient(t2)
-        rot = (self.v * tu2 - self.u * tv2).reshape(-1)[self._in]  # d T / d theta for a rotation of the grid
-        t, tu, tv = (a.reshape(-1)[self._in] for a in (t2, tu2, tv2))  # (M,) at the window's pixels
-        # Jacobian columns per pixel: [T, 1, -amp T_u, -amp T_v, amp dT/dtheta]; the amp factors
-        # are pulled out so that the normal equations of all robots are two matrix products
-        j = np.stack([t, np.ones_like(t), -tu, -tv, rot], -1).astype(np.float32)  # (M, 5)
-        jj = (j[:, :, None] * j[:, None, :]).reshape(len(j), 25)  # (M, 25)
+        normalised correlation with the template inside the disc (K,). ``sample``: the frame
+        already sampled at (c, angle) ((K, M), what the last fit left in ``last_sample``)."""
+        t, j, jj, win, m, tv_ = self._jac
         c = c.astype(np.float64).copy()
         angle = angle.astype(np.float64).copy()
         k = len(c)
         amp = np.ones(k)
         robust = np.ones((k, t.size), np.float32)
-        win = self.window.reshape(-1)[self._in].astype(np.float32)
-        tf = t.astype(np.float32)
+        tf = t
         own = self._own.copy() if add_own else None
         c0, a0 = c.copy(), angle.copy()
         for it in range(iterations):
-            s = self._sample(c, angle)
+            s = self._sample(c, angle) if it > 0 or sample is None else sample
             if own is not None:  # the robot's own template was taken out with the others: put it back
                 s = s + self._own_at(c, angle, c0, a0, own)
             sf = s
@@ -592,11 +656,10 @@ class _TemplateFit:
         s = self._sample(c, angle)
         if own is not None:
             s = s + self._own_at(c, angle, c0, a0, own)
-        m = win > 0.5
-        sv, tv_ = s[:, m], t[m]
+        sv = s[:, m]
         sv = sv - sv.mean(axis=1, keepdims=True)
-        tv_ = tv_ - tv_.mean()
         ncc = (sv @ tv_) / np.maximum(np.sqrt((sv * sv).sum(axis=1) * (tv_ @ tv_)), 1e-12)
+        self.last_sample = None if own is not None else s
         return c, angle, amp, ncc
 
 
@@ -607,6 +670,19 @@ def _cap_moment(dv, px, py, r):
     area = disc.sum(axis=(1, 2))
     wd = disc * dv
     return -(wd * px).sum(axis=(1, 2)) / area, -(wd * py).sum(axis=(1, 2)) / area, disc
+
+
+def _strongest(xy: np.ndarray, score: np.ndarray, min_dist: float) -> np.ndarray:
+    """(K,) bool: no point within min_dist has a higher score (ties: the first one wins)."""
+    best = np.ones(len(xy), bool)
+    if len(xy) < 2:
+        return best
+    pairs = cKDTree(xy).query_pairs(min_dist, output_type="ndarray")
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        j_wins = (score[j] > score[i]) | ((score[j] == score[i]) & (j < i))
+        best[np.where(j_wins, i, j)] = False
+    return best
 
 
 def _suppress_duplicates(xy: np.ndarray, quality: np.ndarray, min_dist: float) -> np.ndarray:
@@ -653,6 +729,28 @@ def _flag_near(quality: np.ndarray, xy_px: np.ndarray, boxes: list, r_px: float)
 
 
 # ====================================================================================== rods
+@functools.lru_cache(maxsize=16)
+def _disc_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """(dy, dx) int offsets of the pixels cv2.circle fills for a disc of this radius."""
+    n = 2 * radius + 1
+    canvas = np.zeros((n, n), np.uint8)
+    cv2.circle(canvas, (radius, radius), radius, 1, -1)
+    dy, dx = np.nonzero(canvas)
+    return dy - radius, dx - radius
+
+
+def _stamp(img: np.ndarray, centres: np.ndarray, radius: int, value: int) -> None:
+    """Fill discs of ``radius`` px around integer centres (K, 2) x, y in img (in place), as
+    cv2.circle(img, centre, radius, value, -1) would, clipped at the edges."""
+    if len(centres) == 0:
+        return
+    dy, dx = _disc_offsets(radius)
+    ys = (centres[:, 1, None] + dy[None, :]).ravel()
+    xs = (centres[:, 0, None] + dx[None, :]).ravel()
+    ok = (ys >= 0) & (ys < img.shape[0]) & (xs >= 0) & (xs < img.shape[1])
+    img[ys[ok], xs[ok]] = value
+
+
 def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
     """Rods and large dark blobs -> (rods (R, 3) x_px, y_px, phi_px; quality (R,);
     bubble boxes [(x0, y0, x1, y1) px]; messages)."""
@@ -662,10 +760,9 @@ def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
     k = max(3, int(round(0.3 * cfg.rod_width_um / cal.um_per_px)) | 1)  # half-res px, < the rod's width
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     robot_mask = np.zeros((h, w), np.uint8)
-    for x, y in robots_px[:, :2]:  # over robots: erase their discs (caps are dark too)
-        cv2.circle(mask, (int(round(x / 2 - 0.25)), int(round(y / 2 - 0.25))),
-                   int(math.ceil((r_px + 1.5) / 2)), 0, -1)
-        cv2.circle(robot_mask, (int(round(x)), int(round(y))), int(math.ceil(r_px + 2.0)), 1, -1)
+    # erase the robots' discs (caps are dark too); mark them at full resolution
+    _stamp(mask, np.rint(robots_px[:, :2] / 2 - 0.25).astype(np.int64), int(math.ceil((r_px + 1.5) / 2)), 0)
+    _stamp(robot_mask, np.rint(robots_px[:, :2]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     s = cal.um_per_px
     length_px, width_px = cfg.rod_length_um / s, cfg.rod_width_um / s
