@@ -316,6 +316,7 @@ class RodSummary:
     """One rod's outcome."""
 
     rod: int
+    """Rod index (the backend's order; the simulator's rods left to right)."""
     commanded: int
     """Commanded sense, +1 CCW / -1 CW."""
     turned_rad: float
@@ -323,6 +324,7 @@ class RodSummary:
     mean_abs_omega: float
     """Mean |turn| per action, rad/action (the training metric ``abs_omega``)."""
     actions: int
+    """Actions taken."""
     team_size: int
     """Present robots in the rod's team at the end."""
     switches: int
@@ -347,6 +349,7 @@ class DemoResult:
     """What :func:`run_demo` returns."""
 
     rods: list[RodSummary]
+    """Per rod, in rod order."""
     actions: int
     """Actions taken (fewer than asked when interrupted)."""
     interrupted: bool = False
