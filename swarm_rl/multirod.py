@@ -141,20 +141,24 @@ class TeamAssigner:
 class SenseConfig:
     """When a team switches between the policy and its mirror image.
 
-    A policy trained on |omega| turns a rod in whichever sense the swarm happens to pick. Each
-    team starts with the policy (mirrored when ``prior`` says the policy turns rods against the
+    A policy trained on |omega| turns a rod in whichever sense the swarm happens to pick (in
+    practice a trained policy has a preferred sense; its mirror image has the other). Each team
+    starts with the policy (mirrored when ``prior`` says the policy turns rods against the
     team's commanded sense) and commits to it. After every action the rod's signed turn over the
     last ``window`` actions is compared with the commanded sense s: if s * turn < -threshold,
     the team's policy is turning the rod the wrong way, and the team switches to the other
-    image (policy <-> mirror). The window then restarts, so the next switch needs ``window``
-    fresh actions of clearly wrong rotation: the threshold is a dead band against noise and
-    the restart a hold time, together the hysteresis. Rotation in the commanded sense, or too
-    little rotation to tell, never switches.
+    image (policy <-> mirror). After a switch the next ``settle`` actions are not counted (the
+    swarm needs a few actions to rearrange before the rod answers; meanwhile it keeps turning
+    the old way), then the window fills afresh: two switches of one team are at least
+    ``settle + window`` actions apart. The threshold is a dead band against noise, the settle
+    and fresh window a hold time: together the hysteresis. Rotation in the commanded sense, or
+    too little rotation to tell, never switches.
     """
 
     window: int = 5
-    """Actions of rod rotation each decision looks at (and the least number of actions between
-    two switches of one team)."""
+    """Actions of rod rotation each decision looks at."""
+    settle: int = 5
+    """Actions after a switch that no decision counts (the swarm rearranging)."""
     threshold_rad: float = 0.05
     """Dead band: switch only when the rod turned more than this against its commanded sense
     over the window, rad."""
@@ -165,6 +169,8 @@ class SenseConfig:
     def __post_init__(self) -> None:
         if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
             raise ValueError(f"SenseConfig.window must be an int >= 1, got {self.window!r}")
+        if isinstance(self.settle, bool) or not isinstance(self.settle, int) or self.settle < 0:
+            raise ValueError(f"SenseConfig.settle must be an int >= 0, got {self.settle!r}")
         if not (isinstance(self.threshold_rad, (int, float)) and math.isfinite(self.threshold_rad)
                 and self.threshold_rad >= 0):
             raise ValueError(f"SenseConfig.threshold_rad must be a finite number >= 0, got {self.threshold_rad!r}")
@@ -186,6 +192,7 @@ class SenseController:
         self.mirrored = (self.commanded == -config.prior) if config.prior else np.zeros(len(commanded), bool)
         self.switches = np.zeros(len(commanded), dtype=np.int64)
         self._recent: list[list[float]] = [[] for _ in commanded]
+        self._settling = np.zeros(len(commanded), dtype=np.int64)  # actions still to skip
 
     def update(self, turn_rad) -> np.ndarray:
         """Feed one action's signed rod turns (R,) rad; returns the mirrored flags (R,) bool for
@@ -195,12 +202,16 @@ class SenseController:
             raise ValueError(f"turn_rad must have shape {self.commanded.shape} (one per rod), got {turn_rad.shape}")
         w = self.config.window
         for r, d in enumerate(turn_rad):
+            if self._settling[r]:
+                self._settling[r] -= 1
+                continue
             recent = self._recent[r]
             recent.append(float(d))
             del recent[:-w]
             if len(recent) == w and self.commanded[r] * sum(recent) < -self.config.threshold_rad:
                 self.mirrored[r] = ~self.mirrored[r]
                 self.switches[r] += 1
+                self._settling[r] = self.config.settle
                 recent.clear()
         return self.mirrored.copy()
 

@@ -66,17 +66,18 @@ def test_recheck_moves_a_robot_that_wandered_to_another_rod_with_a_margin():
     assert team[0] == 0
 
 
-def test_sense_rule_commits_then_switches_once_per_window_of_wrong_rotation():
-    senses = SenseController(SenseConfig(window=3, threshold_rad=0.05), [1, -1])
+def test_sense_rule_commits_then_switches_after_settling_and_a_fresh_window():
+    senses = SenseController(SenseConfig(window=3, settle=2, threshold_rad=0.05), [1, -1])
     assert not senses.mirrored.any()
-    # rod 0 turns with its command, rod 1 (commanded CW) turns CCW: 3 actions of 0.03 rad
-    for k in range(2):
-        np.testing.assert_array_equal(senses.update([0.03, 0.03]), [False, False])  # window not full
-    np.testing.assert_array_equal(senses.update([0.03, 0.03]), [False, True])  # 0.09 > 0.05 wrong
-    # the window restarted: two more wrong actions do not switch back yet
-    np.testing.assert_array_equal(senses.update([0.03, 0.03]), [False, True])
-    np.testing.assert_array_equal(senses.update([0.03, 0.03]), [False, True])
-    np.testing.assert_array_equal(senses.update([0.03, 0.03]), [False, False])  # switched back
+    # rod 0 turns with its command, rod 1 (commanded CW) turns CCW: 0.03 rad per action
+    flags = [senses.update([0.03, 0.03])[1] for _ in range(11)]
+    # switch once the window is full (3 x 0.03 > 0.05 wrong), then 2 actions skipped and a
+    # fresh window of 3 before the next switch: actions 3, 8, 13, ...
+    assert flags == [False, False, True, True, True, True, True, False, False, False, False]
+    np.testing.assert_array_equal(senses.switches, [0, 2])
+    # rotation in the commanded sense never switches
+    for _ in range(10):
+        senses.update([0.03, -0.03])
     np.testing.assert_array_equal(senses.switches, [0, 2])
     # inside the dead band: no switch however long
     for _ in range(10):
@@ -92,6 +93,8 @@ def test_sense_prior_starts_teams_commanded_against_it_mirrored():
         SenseController(SenseConfig(), [1, 0])
     with pytest.raises(ValueError, match="window"):
         SenseConfig(window=0)
+    with pytest.raises(ValueError, match="settle"):
+        SenseConfig(settle=-1)
 
 
 def test_rod_turn_unwraps_across_the_rods_half_turn_symmetry():
@@ -151,7 +154,8 @@ def _always_left_pilot(commanded, window=2):
     observe = lambda robots, rods, present, team: np.zeros((len(robots), 10), np.float32)  # noqa: E731
     return MultiRodPilot(MirroredPolicy(policy, ObservationLayout(cones=5, blocks=2)), observe,
                          TeamAssigner(TeamConfig(), 96.0),
-                         SenseController(SenseConfig(window=window, threshold_rad=0.05), commanded))
+                         SenseController(SenseConfig(window=window, settle=0, threshold_rad=0.05),
+                                         commanded))
 
 
 def test_run_demo_mirrors_the_team_commanded_against_the_policy(tmp_path):
