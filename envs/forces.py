@@ -57,7 +57,7 @@ PARAMS_FIELDS = (
     ("use_stop", np.bool_, "whether the stop rule is on"),
 )
 """(name, dtype, meaning) of each field of the kernels' parameter record; built per
-``PhysicsParams`` by ``physics._packed_params``."""
+``PhysicsParams`` by ``physics._record``."""
 
 PARAMS_DTYPE = np.dtype([(name, dtype) for name, dtype, _ in PARAMS_FIELDS], align=True)
 """numpy structured dtype of the parameter record; kernels take a (1,) array of it."""

@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -209,14 +210,35 @@ class StepInfo:
     engine printed a line for each; a nonzero count means overlapping bodies."""
 
 
-def _pack_params(p: PhysicsParams, *, stop_rule: bool = True) -> np.ndarray:
-    """The kernels' parameter record of ``p``: a (1,) :data:`forces.PARAMS_DTYPE` array (a fresh
-    copy of a per-params cache); ``stop_rule=False`` switches the rig's stop rule off."""
-    return _packed_params(p, stop_rule).copy()
+class _Packed(NamedTuple):
+    """What the kernels need of one :class:`PhysicsParams` (read-only arrays, cached)."""
+
+    record: np.ndarray
+    """(1,) :data:`forces.PARAMS_DTYPE` parameter record, the stop rule as in the params."""
+    record_free: np.ndarray
+    """The same without the stop rule (:func:`drive`)."""
+    speed: np.ndarray
+    """(4,) drive speed of each action id, um/s."""
+    turn: np.ndarray
+    """(4,) turning rate of each action id, rad/s."""
+    cls: np.ndarray
+    """(4,) int64 noise class of each action id."""
 
 
 @functools.lru_cache(maxsize=64)
-def _packed_params(p: PhysicsParams, stop_rule: bool = True) -> np.ndarray:
+def _packed_params(p: PhysicsParams) -> _Packed:
+    v = np.array([0.0, p.v_forward_um_s, p.v_turn_um_s, p.v_turn_um_s])
+    w = np.array([0.0, 0.0, p.omega_turn_rad_s, -p.omega_turn_rad_s])
+    c = np.array([forces.STATIONARY, forces.FORWARD, forces.TURNING, forces.TURNING],
+                 dtype=np.int64)
+    out = _Packed(_record(p, stop_rule=True), _record(p, stop_rule=False), v, w, c)
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
+def _record(p: PhysicsParams, *, stop_rule: bool) -> np.ndarray:
+    """The kernels' parameter record of ``p``: named fields, derived constants computed once."""
     dt = p.dt_s
     zeta = p.zeta_c
     sigma = p.sigma_c_um
@@ -248,20 +270,7 @@ def _packed_params(p: PhysicsParams, stop_rule: bool = True) -> np.ndarray:
     rec = np.zeros(1, dtype=forces.PARAMS_DTYPE)
     for name, value in values.items():
         rec[name] = value
-    rec.flags.writeable = False
     return rec
-
-
-@functools.lru_cache(maxsize=64)
-def _action_drives(p: PhysicsParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per action id: the drive speed (um/s), turning rate (rad/s) and noise class."""
-    v = np.array([0.0, p.v_forward_um_s, p.v_turn_um_s, p.v_turn_um_s])
-    w = np.array([0.0, 0.0, p.omega_turn_rad_s, -p.omega_turn_rad_s])
-    c = np.array([forces.STATIONARY, forces.FORWARD, forces.TURNING, forces.TURNING],
-                 dtype=np.int64)
-    for a in (v, w, c):
-        a.flags.writeable = False
-    return v, w, c
 
 
 def _cap_radius2(p: PhysicsParams) -> float:
@@ -403,9 +412,9 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
         noisy = False
     capped = np.zeros(w, dtype=np.int64)
     starts = _lockstep_groups(robots, rods, obst) if lockstep and w > 1 else None
-    table_v, table_w, table_c = _action_drives(params)
-    _simulate(robots, rods, table_v[acts], table_w[acts], table_c[acts], pres, obst, keys, noisy,
-              _pack_params(params), params.n_substeps, capped, starts)
+    packed = _packed_params(params)
+    _simulate(robots, rods, packed.speed[acts], packed.turn[acts], packed.cls[acts], pres, obst,
+              keys, noisy, packed.record, params.n_substeps, capped, starts)
     if return_info:
         return robots, rods, StepInfo(noise_keys=keys if noisy else None, capped_contacts=capped)
     return robots, rods
@@ -557,7 +566,7 @@ def drive(robots, rods, speed_um_s, turn_rate_rad_s, params: PhysicsParams, *, n
     keys, noisy = _noise_keys(rng, noise_keys, w)
     capped = np.zeros(w, dtype=np.int64)
     _simulate(robots, rods, speed, turn, cls, pres, obst, keys, noisy,
-              _pack_params(params, stop_rule=False), int(n_substeps), capped, None)
+              _packed_params(params).record_free, int(n_substeps), capped, None)
     if return_info:
         return robots, rods, StepInfo(noise_keys=keys if noisy else None, capped_contacts=capped)
     return robots, rods
