@@ -27,7 +27,6 @@ from swarm_rl.envs.forces import (
     NBR_CAP,
     OBS_CAP,
     STATIONARY,
-    bead_offset,
     cell_coords,
     cell_key,
     drive_force,
@@ -36,9 +35,7 @@ from swarm_rl.envs.forces import (
     friction_newton,
     friction_tolerance,
     pair_g_masked,
-    rod_contact,
     rod_displacement,
-    rod_frame,
     rod_obstacle,
     rod_rod,
     rod_turn,
@@ -202,6 +199,13 @@ def _turn_factors(dth, cd, sd, i, n_l):
         cd[i, k], sd[i, k] = turn_cs(dth[i, k])
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _lanes_of(a):
+    """(rows, lanes) of a lane-major (M, L) array, L written as a multiple of LANE_BLOCK (which
+    it is): LLVM then knows that the lane loops need no scalar remainder."""
+    return a.shape[0], (a.shape[1] // LANE_BLOCK) * LANE_BLOCK
+
+
 # ------------------------------------------------------------------ once per action: transposition
 @njit(cache=True, error_model="numpy", inline="always")
 def _robots_to_lanes(pos, speed, turn, cls, pres, n_l):
@@ -268,7 +272,7 @@ def _lanes_to_worlds(pos, rod, capped, x, y, th, rx, ry, rp, capl):
 @njit(cache=True, error_model="numpy", inline="always")
 def _lanes_drive_noisy(states, nz, active, pr, cl, vs, ws, cth, sth, fx, fy, om, prm):
     """Noise, self-propulsion and turning of every robot and lane (MODEL.md §2.3 steps 1, 5)."""
-    n, n_l = active.shape
+    n, n_l = _lanes_of(active)
     for k in range(n_l):
         fill_normals(states[k], nz[k], 3 * n)
     for k in range(n_l):
@@ -281,7 +285,7 @@ def _lanes_drive_noisy(states, nz, active, pr, cl, vs, ws, cth, sth, fx, fy, om,
 @njit(cache=True, error_model="numpy", inline="always")
 def _lanes_drive_noiseless(vz, omz, cth, sth, fx, fy, om):
     """Noiseless drive: force zeta*v*(cos, sin) and turning rate, vz = zeta*v per robot/lane."""
-    n, n_l = vz.shape
+    n, n_l = _lanes_of(vz)
     for i in range(n):
         for k in range(n_l):
             fx[i, k] = vz[i, k] * cth[i, k]
@@ -294,7 +298,7 @@ def _lanes_drive_noiseless(vz, omz, cth, sth, fx, fy, om):
 @njit(cache=True, error_model="numpy", inline="always")
 def _lanes_obstacles(x, y, prf, ox, oy, brute_o, obs_ptr, obs_idx, gl, fx, fy, capl, prm):
     """Robot-obstacle forces in every lane (MODEL.md §2.3 step 2)."""
-    n, n_l = x.shape
+    n, n_l = _lanes_of(x)
     k_obst = ox.shape[0]
     sigma2, eps12, fmax = prm.sigma2, prm.eps12, prm.fmax
     for i in range(n):
@@ -322,155 +326,9 @@ def _lanes_obstacles(x, y, prf, ox, oy, brute_o, obs_ptr, obs_idx, gl, fx, fy, c
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _lanes_pairs(x, y, prf, brute_r, nbr_ptr, nbr_idx, okp, gl, fx, fy, capl, prm):
-    """Robot-robot forces in every lane, Newton's third law, ascending partner order (step 3)."""
-    n, n_l = x.shape
-    sigma2, eps12, fmax = prm.sigma2, prm.eps12, prm.fmax
-    for i in range(n):
-        lo_j, hi_j = (i + 1, n) if brute_r else (nbr_ptr[i], nbr_ptr[i + 1])
-        for m in range(lo_j, hi_j):
-            j = m if brute_r else nbr_idx[m]
-            for k in range(n_l):
-                okp[k] = prf[i, k] * prf[j, k]
-            hit = 0
-            ncap = 0
-            for k in range(n_l):
-                sx = x[j, k] - x[i, k]
-                sy = y[j, k] - y[i, k]
-                r2 = sx * sx + sy * sy
-                inside = (okp[k] != 0.0) & (r2 < sigma2)
-                g, cp = pair_g_masked(r2, inside, sigma2, eps12, fmax)
-                gl[k] = g
-                ncap += cp
-                hit += 1 if inside else 0
-            if ncap:
-                _count_capped(x, y, i, x, y, j, okp, sigma2, eps12, fmax, capl)
-            if hit:
-                for k in range(n_l):
-                    fx[i, k] -= gl[k] * (x[j, k] - x[i, k])
-                for k in range(n_l):
-                    fy[i, k] -= gl[k] * (y[j, k] - y[i, k])
-                for k in range(n_l):
-                    fx[j, k] += gl[k] * (x[j, k] - x[i, k])
-                for k in range(n_l):
-                    fy[j, k] += gl[k] * (y[j, k] - y[i, k])
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lanes_rod_contacts(x, y, prf, rx, ry, ce, se, tl, hl, h2l, h2i, okl, acc_flat, acc, bits1,
-                        float1, fx, fy, frx, fry, trq, tmask, fperp, tlist, n_tl, capl, prm):
-    """Robot-rod contacts in each lane's rod frame (step 4): transmitted forces and torques, and
-    per rod the robots touching it in some lane (tlist, n_tl) with their normal forces."""
-    n, n_l = x.shape
-    n_rod = rx.shape[0]
-    sigma, sigma2, eps12, fmax = prm.sigma, prm.sigma2, prm.eps12, prm.fmax
-    d, inv_d, c_beads, lim, n_beads = prm.d, prm.inv_d, prm.c_beads, prm.lim, prm.n_beads
-    rcap2, keep_t = prm.rcap2, prm.keep_t
-    h2_bits_max = np.iinfo(np.int64).max
-    for i in range(n):
-        for r in range(n_rod):
-            # rod-frame coordinates t (axial), h (normal) in each lane; reach
-            for k in range(n_l):
-                tl[k], hl[k] = rod_frame(x[i, k] - rx[r, k], y[i, k] - ry[r, k], ce[r, k],
-                                         se[r, k])
-            n_ok = 0
-            n_close = 0
-            for k in range(n_l):  # out of reach: h^2 := sigma^2, so no bead is in range
-                ok = (abs(hl[k]) < sigma) & (abs(tl[k]) < lim) & (prf[i, k] != 0.0)
-                okl[k] = 1.0 if ok else 0.0
-                h2 = hl[k] * hl[k] if ok else sigma2
-                h2l[k] = h2
-                n_ok += 1 if ok else 0
-                n_close += 1 if h2 < rcap2 else 0  # can the force cap bind (r^2 >= h^2)?
-            if n_ok == 0:
-                continue
-            # bead range covering every lane in reach: each lane's beads within
-            # sqrt(sigma^2 - h^2) of t, widened as forces.bead_range (integer min/max
-            # reductions vectorise; floating-point ones would not)
-            h2_bits = h2_bits_max  # min over lanes of h^2 >= 0, as its (monotone) bit pattern
-            for k in range(n_l):
-                h2_bits = min(h2_bits, h2i[k])
-            bits1[0] = h2_bits
-            half = math.sqrt(sigma2 - float1[0])  # >= every lane's half-width
-            lo_u = n_beads
-            hi_u = -1
-            for k in range(n_l):
-                lo_k = int(np.floor((tl[k] - half) * inv_d + c_beads - 1e-6))
-                lo_u = min(lo_u, lo_k if okl[k] != 0.0 else n_beads)
-            for k in range(n_l):
-                hi_k = int(np.ceil((tl[k] + half) * inv_d + c_beads + 1e-6))
-                hi_u = max(hi_u, hi_k if okl[k] != 0.0 else -1)
-            lo_u = max(lo_u, 0)
-            hi_u = min(hi_u, n_beads - 1)
-            # beads lo_u..hi_u, in bead order: axial force, torque, sum of g
-            for q in range(3 * n_l):
-                acc_flat[q] = 0.0
-            if n_close == 0:  # no lane where the cap can bind (r^2 >= h^2 >= rcap2)
-                for j in range(lo_u, hi_u + 1):
-                    sj = bead_offset(j, c_beads, d)
-                    for k in range(n_l):
-                        a_j = sj - tl[k]
-                        r2 = a_j * a_j + h2l[k]
-                        inside = r2 < sigma2
-                        r2s = r2 if inside else sigma2
-                        inv = 1.0 / r2s
-                        s2 = sigma2 * inv
-                        s6 = s2 * s2 * s2
-                        g = eps12 * (s6 * s6 - s6) * inv
-                        g = g if inside else 0.0
-                        acc[0, k] += g * a_j
-                        acc[1, k] += sj * g
-                        acc[2, k] += g
-            else:
-                for j in range(lo_u, hi_u + 1):
-                    sj = bead_offset(j, c_beads, d)
-                    for k in range(n_l):
-                        a_j = sj - tl[k]
-                        r2 = a_j * a_j + h2l[k]
-                        inside = r2 < sigma2
-                        g, cp = pair_g_masked(r2, inside, sigma2, eps12, fmax)
-                        capl[k] += cp
-                        acc[0, k] += g * a_j
-                        acc[1, k] += sj * g
-                        acc[2, k] += g
-            # transmitted force (lanes without contact have all sums 0 and add zeros); each
-            # loop writes one array
-            for k in range(n_l):
-                tx, _, _, _ = rod_contact(acc[0, k], acc[2, k], acc[1, k], hl[k], keep_t,
-                                          ce[r, k], se[r, k])
-                fx[i, k] -= tx
-            for k in range(n_l):
-                _, ty, _, _ = rod_contact(acc[0, k], acc[2, k], acc[1, k], hl[k], keep_t,
-                                          ce[r, k], se[r, k])
-                fy[i, k] -= ty
-            for k in range(n_l):
-                tx, _, _, _ = rod_contact(acc[0, k], acc[2, k], acc[1, k], hl[k], keep_t,
-                                          ce[r, k], se[r, k])
-                frx[r, k] += tx
-            for k in range(n_l):
-                _, ty, _, _ = rod_contact(acc[0, k], acc[2, k], acc[1, k], hl[k], keep_t,
-                                          ce[r, k], se[r, k])
-                fry[r, k] += ty
-            for k in range(n_l):
-                _, _, tq, _ = rod_contact(acc[0, k], acc[2, k], acc[1, k], hl[k], keep_t,
-                                          ce[r, k], se[r, k])
-                trq[r, k] += tq
-            # touches (sum of g != 0) and their normal-force magnitude, for friction
-            n_t = 0
-            for k in range(n_l):
-                tmask[i, r, k] = 1.0 if acc[2, k] != 0.0 else 0.0
-                _, _, _, fperp[i, r, k] = rod_contact(acc[0, k], acc[2, k], acc[1, k], hl[k],
-                                                      keep_t, ce[r, k], se[r, k])  # 0: no touch
-                n_t += 1 if acc[2, k] != 0.0 else 0
-            if n_t:
-                tlist[r, n_tl[r]] = i
-                n_tl[r] += 1
-
-
-@njit(cache=True, error_model="numpy", inline="always")
 def _lanes_rod_bodies(rx, ry, ce, se, ox, oy, frx, fry, trq, capl, prm):
     """Rod-obstacle (step 6) and rod-rod forces, lane by lane as the scalar kernel."""
-    n_rod, n_l = rx.shape
+    n_rod, n_l = _lanes_of(rx)
     k_obst = ox.shape[0]
     for k in range(n_l):
         for r in range(n_rod):
@@ -500,7 +358,7 @@ def _lanes_friction(r, tlist, n_tl, ce, se, fx, fy, frx, fry, fperp, tmask, u_ro
     """Coulomb friction along rod r (step 8): kernels._solve_friction in every lane at once,
     dense over the robots touching in any lane (cap 0 and no sticking where a robot does not
     touch, which adds exact zeros); each lane runs its own iterations."""
-    n_l = ce.shape[1]
+    _, n_l = _lanes_of(ce)
     zeta, zpar, mu_f, inv_zeta = prm.zeta, prm.zeta_par, prm.mu_f, prm.inv_zeta
     nt_u = n_tl[r]
     for k in range(n_l):
@@ -588,7 +446,7 @@ def _lanes_friction(r, tlist, n_tl, ce, se, fx, fy, frx, fry, fperp, tmask, u_ro
 def _lanes_move_robots(x, y, th, xb, yb, fx, fy, om, cth, sth, dthz, cdz, sdz, gl, noisy, prm):
     """Move every robot and lane (step 9); returns how many moved beyond half the skin since the
     last list build."""
-    n, n_l = x.shape
+    n, n_l = _lanes_of(x)
     dt, dt_zeta, half_skin2 = prm.dt, prm.dt_zeta, prm.half_skin2
     n_far = 0
     for i in range(n):
@@ -629,7 +487,7 @@ def _lanes_move_robots(x, y, th, xb, yb, fx, fy, om, cth, sth, dthz, cdz, sdz, g
 @njit(cache=True, error_model="numpy", inline="always")
 def _lanes_move_rods(rx, ry, rp, ce, se, frx, fry, trq, rdth, rcd, rsd, gl, prm):
     """Move every rod and lane (step 10): anisotropic drag, axis turned as the scalar kernel."""
-    n_rod, n_l = rx.shape
+    n_rod, n_l = _lanes_of(rx)
     for r in range(n_rod):
         for k in range(n_l):
             dx, dy = rod_displacement(frx[r, k], fry[r, k], ce[r, k], se[r, k], prm)
@@ -654,7 +512,7 @@ def _lanes_move_rods(rx, ry, rp, ce, se, frx, fry, trq, rdth, rcd, rsd, gl, prm)
 @njit(cache=True, error_model="numpy", inline="always")
 def _lanes_stop_rule(active, cl, x, y, th, x0, y0, th0, prm):
     """The rig's stop rule in every lane: driven robots that reached it become stationary."""
-    n, n_l = x.shape
+    n, n_l = _lanes_of(x)
     for i in range(n):
         for k in range(n_l):
             if active[i, k] and stop_reached(cl[i, k], x[i, k] - x0[i, k], y[i, k] - y0[i, k],
@@ -758,6 +616,12 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
     brute_o = False
     use_stop = prm.use_stop
     check_every = prm.check_every
+    # The robot-robot and robot-rod loops stay in this body, written out: moved into a helper
+    # (inlined or not) the lock-step kernel ran slower (no speed claim here: see the notes).
+    sigma, sigma2, eps12, fmax = prm.sigma, prm.sigma2, prm.eps12, prm.fmax
+    d, inv_d, c_beads, lim, n_beads = prm.d, prm.inv_d, prm.c_beads, prm.lim, prm.n_beads
+    rcap2, keep_t = prm.rcap2, prm.keep_t
+    h2_bits_max = np.iinfo(np.int64).max
 
     for r in range(n_rod):  # rod axes, turned with the rods below (as the scalar kernel)
         for k in range(n_l):
@@ -781,13 +645,129 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
             _lanes_drive_noisy(states, nz, active, pr, cl, vs, ws, cth, sth, fx, fy, om, prm)
         else:
             _lanes_drive_noiseless(vz, omz, cth, sth, fx, fy, om)
-        # 2. robot-obstacle, 3. robot-robot, 4. robot-rod
+        # 2. robot-obstacle
         if k_obst > 0:
             _lanes_obstacles(x, y, prf, ox, oy, brute_o, obs_ptr, obs_idx, gl, fx, fy, capl, prm)
-        _lanes_pairs(x, y, prf, brute_r, nbr_ptr, nbr_idx, okp, gl, fx, fy, capl, prm)
-        _lanes_rod_contacts(x, y, prf, rx, ry, ce, se, tl, hl, h2l, h2i, okl, acc_flat, acc,
-                            bits1, float1, fx, fy, frx, fry, trq, tmask, fperp, tlist, n_tl,
-                            capl, prm)
+        # 3. robot-robot, Newton's third law, ascending partner order
+        for i in range(n):
+            lo_j, hi_j = (i + 1, n) if brute_r else (nbr_ptr[i], nbr_ptr[i + 1])
+            for m in range(lo_j, hi_j):
+                j = m if brute_r else nbr_idx[m]
+                for k in range(n_l):
+                    okp[k] = prf[i, k] * prf[j, k]
+                hit = 0
+                ncap = 0
+                for k in range(n_l):
+                    sx = x[j, k] - x[i, k]
+                    sy = y[j, k] - y[i, k]
+                    r2 = sx * sx + sy * sy
+                    inside = (okp[k] != 0.0) & (r2 < sigma2)
+                    g, cp = pair_g_masked(r2, inside, sigma2, eps12, fmax)
+                    gl[k] = g
+                    ncap += cp
+                    hit += 1 if inside else 0
+                if ncap:
+                    _count_capped(x, y, i, x, y, j, okp, sigma2, eps12, fmax, capl)
+                if hit:
+                    for k in range(n_l):
+                        fx[i, k] -= gl[k] * (x[j, k] - x[i, k])
+                    for k in range(n_l):
+                        fy[i, k] -= gl[k] * (y[j, k] - y[i, k])
+                    for k in range(n_l):
+                        fx[j, k] += gl[k] * (x[j, k] - x[i, k])
+                    for k in range(n_l):
+                        fy[j, k] += gl[k] * (y[j, k] - y[i, k])
+        # 4. robot-rod contact, in each lane's rod frame (forces.rod_frame, forces.bead_offset
+        #    and forces.rod_contact written out, the same operations in the same order)
+        for i in range(n):
+            for r in range(n_rod):
+                # rod-frame coordinates t (axial), h (normal) in each lane; reach
+                for k in range(n_l):
+                    px = x[i, k] - rx[r, k]
+                    py = y[i, k] - ry[r, k]
+                    tl[k] = px * ce[r, k] + py * se[r, k]
+                    hl[k] = -px * se[r, k] + py * ce[r, k]
+                n_ok = 0
+                n_close = 0
+                for k in range(n_l):  # out of reach: h^2 := sigma^2, so no bead is in range
+                    ok = (abs(hl[k]) < sigma) & (abs(tl[k]) < lim) & (prf[i, k] != 0.0)
+                    okl[k] = 1.0 if ok else 0.0
+                    h2 = hl[k] * hl[k] if ok else sigma2
+                    h2l[k] = h2
+                    n_ok += 1 if ok else 0
+                    n_close += 1 if h2 < rcap2 else 0  # can the force cap bind (r^2 >= h^2)?
+                if n_ok == 0:
+                    continue
+                # bead range covering every lane in reach: each lane's beads within
+                # sqrt(sigma^2 - h^2) of t, widened as kernels._bead_range (integer min/max
+                # reductions vectorise; floating-point ones would not)
+                h2_bits = h2_bits_max  # min over lanes of h^2 >= 0, as its (monotone) bit pattern
+                for k in range(n_l):
+                    h2_bits = min(h2_bits, h2i[k])
+                bits1[0] = h2_bits
+                half = math.sqrt(sigma2 - float1[0])  # >= every lane's half-width
+                lo_u = n_beads
+                hi_u = -1
+                for k in range(n_l):
+                    lo_k = int(np.floor((tl[k] - half) * inv_d + c_beads - 1e-6))
+                    lo_u = min(lo_u, lo_k if okl[k] != 0.0 else n_beads)
+                for k in range(n_l):
+                    hi_k = int(np.ceil((tl[k] + half) * inv_d + c_beads + 1e-6))
+                    hi_u = max(hi_u, hi_k if okl[k] != 0.0 else -1)
+                lo_u = max(lo_u, 0)
+                hi_u = min(hi_u, n_beads - 1)
+                # beads lo_u..hi_u, in bead order: axial force, normal force, torque, sum of g
+                for q in range(3 * n_l):
+                    acc_flat[q] = 0.0
+                if n_close == 0:  # no lane where the cap can bind (r^2 >= h^2 >= rcap2)
+                    for j in range(lo_u, hi_u + 1):
+                        sj = (j - c_beads) * d
+                        for k in range(n_l):
+                            a_j = sj - tl[k]
+                            r2 = a_j * a_j + h2l[k]
+                            inside = r2 < sigma2
+                            r2s = r2 if inside else sigma2
+                            inv = 1.0 / r2s
+                            s2 = sigma2 * inv
+                            s6 = s2 * s2 * s2
+                            g = eps12 * (s6 * s6 - s6) * inv
+                            g = g if inside else 0.0
+                            acc[0, k] += g * a_j
+                            acc[1, k] += sj * g
+                            acc[2, k] += g
+                else:
+                    for j in range(lo_u, hi_u + 1):
+                        sj = (j - c_beads) * d
+                        for k in range(n_l):
+                            a_j = sj - tl[k]
+                            r2 = a_j * a_j + h2l[k]
+                            inside = r2 < sigma2
+                            g, cp = pair_g_masked(r2, inside, sigma2, eps12, fmax)
+                            capl[k] += cp
+                            acc[0, k] += g * a_j
+                            acc[1, k] += sj * g
+                            acc[2, k] += g
+                # transmitted force (lanes without contact have all sums 0 and add zeros)
+                # (normal force on the rod -h * sum g; each loop writes one array)
+                for k in range(n_l):
+                    fx[i, k] -= (acc[0, k] * keep_t) * ce[r, k] - (-(hl[k] * acc[2, k])) * se[r, k]
+                for k in range(n_l):
+                    fy[i, k] -= (acc[0, k] * keep_t) * se[r, k] + (-(hl[k] * acc[2, k])) * ce[r, k]
+                for k in range(n_l):
+                    frx[r, k] += (acc[0, k] * keep_t) * ce[r, k] - (-(hl[k] * acc[2, k])) * se[r, k]
+                for k in range(n_l):
+                    fry[r, k] += (acc[0, k] * keep_t) * se[r, k] + (-(hl[k] * acc[2, k])) * ce[r, k]
+                for k in range(n_l):
+                    trq[r, k] += -(hl[k] * acc[1, k])
+                # touches (sum of g != 0) and their normal-force magnitude, for friction
+                n_t = 0
+                for k in range(n_l):
+                    tmask[i, r, k] = 1.0 if acc[2, k] != 0.0 else 0.0
+                    fperp[i, r, k] = acc[2, k] * abs(hl[k])  # 0 where not touching
+                    n_t += 1 if acc[2, k] != 0.0 else 0
+                if n_t:
+                    tlist[r, n_tl[r]] = i
+                    n_tl[r] += 1
         # 6. rod-obstacle and 6b. rod-rod
         if k_obst > 0 or n_rod > 1:
             _lanes_rod_bodies(rx, ry, ce, se, ox, oy, frx, fry, trq, capl, prm)
