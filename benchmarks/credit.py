@@ -31,13 +31,14 @@ from torchrl.envs.utils import step_mdp
 
 from physics import packed_at_rod  # benchmarks/physics.py: the same packed layout
 from swarm_rl import keys as K
-from swarm_rl.credit import CounterfactualCredit, coarse_params
+from swarm_rl.credit import CounterfactualCredit
 from swarm_rl.envs import make_env, simd
-from swarm_rl.envs.model import SimModel
+from swarm_rl.envs.model import SimModelFactory
+from swarm_rl.envs.tasks import wrap_angle
 
 AUTHORS_MS = {("grid", 30): 39.0, ("packed", 30): 139.0, ("grid", 100): 190.0}
-"""The authors' serial CR cost per action step, ms (issue 4; for 100 robots one figure is quoted,
-taken here as the start grid)."""
+"""The authors' serial CR cost per action step, ms (for 100 robots one figure is quoted, taken
+here as the start grid)."""
 
 
 def start(env, base, layout: str):
@@ -65,8 +66,7 @@ def pushing_policy(td, gen, eps: float = 0.2):
     rel = robots[..., :2] - rods[..., :2]
     s = np.clip((rel * axis).sum(-1, keepdims=True), -48.0, 48.0)
     goal = rods[..., :2] + s * axis - robots[..., :2]
-    delta = np.arctan2(goal[..., 1], goal[..., 0]) - robots[..., 2]
-    delta = (delta + math.pi) % (2 * math.pi) - math.pi
+    delta = wrap_angle(np.arctan2(goal[..., 1], goal[..., 0]) - robots[..., 2])
     action = np.where(np.abs(delta) < math.pi / 10, 1, np.where(delta > 0, 2, 3))
     rand = torch.rand(action.shape, generator=gen).numpy() < eps
     action = np.where(rand, torch.randint(0, 4, action.shape, generator=gen).numpy(), action)
@@ -110,9 +110,9 @@ def speed(args) -> None:
                 base = make_env("rotation", n_agents=n, num_envs=b, seed=0)
                 plain, _ = time_env(base, base, layout, args.steps, args.repeats)
                 rows = [("plain", plain, 0.0)]
-                models = [("exact", base.sim_model())]
+                models = [("exact", SimModelFactory()(base))]
                 if layout == "packed" and n == args.n[0]:
-                    models += [(f"{s} substeps", SimModel(coarse_params(base.params, s), "rotation"))
+                    models += [(f"{s} substeps", SimModelFactory(s)(base))
                                for s in args.substeps if s != base.params.n_substeps]
                 for name, model in models:
                     env = TransformedEnv(base, CounterfactualCredit(model))
@@ -143,9 +143,9 @@ def agreement(args, task: str) -> None:
         source = f"the trained policy of {args.policy}"
     base = make_env(task, n_agents=n, num_envs=b, seed=1)
     # touch bonus off: it is the same under both models and would inflate the correlation
-    exact = CounterfactualCredit(base.sim_model(), touch_bonus=0.0)
+    exact = CounterfactualCredit(SimModelFactory()(base), touch_bonus=0.0)
     env = TransformedEnv(base, exact)
-    cheap = {s: CounterfactualCredit(SimModel(coarse_params(base.params, s), task), touch_bonus=0.0)
+    cheap = {s: CounterfactualCredit(SimModelFactory(s)(base), touch_bonus=0.0)
              for s in args.substeps if s != base.params.n_substeps}
     gen = torch.Generator().manual_seed(1)
     td = env.reset()

@@ -19,19 +19,9 @@ import numpy as np
 
 from swarm_rl.envs import simd
 from swarm_rl.envs.physics import PhysicsParams, step
+from swarm_rl.envs.tasks import start_grid  # the MODEL.md §5 start grid
 
 FORTRAN_MS = {30: (5.3, 8.4), 100: (20.8, 32.9), 200: (48.0, 75.0), 1000: (460.0, 623.0)}
-
-
-def start_grid(n: int, rng: np.random.Generator) -> np.ndarray:
-    """MODEL.md §5 'standard' start: n distinct grid sites, 10 um corridor around the rod."""
-    sn = int(math.sqrt(n)) + 1
-    xs = [(i + 0.5) * 10.0 for i in range(-sn // 2 - 2, sn // 2 + 1)]
-    ys = [j * 10.0 for j in range(-sn // 2 - 1, sn // 2 + 1)]
-    sites = np.array([(x - 10.0 if x <= 0 else x + 10.0, y) for x in xs for y in ys])
-    pick = rng.choice(len(sites), size=n, replace=False)
-    theta = rng.uniform(0.0, 2.0 * math.pi, size=n)
-    return np.column_stack([sites[pick], theta])
 
 
 def packed_at_rod(n: int, spacing: float = 6.2) -> np.ndarray:

@@ -18,11 +18,10 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from swarm_rl import keys as K
-from swarm_rl.credit import coarse_params
 from swarm_rl.envs.model import SimModel
 from swarm_rl.envs.physics import N_ACTIONS, PhysicsParams, step
 from swarm_rl.envs.sensing import observe
-from swarm_rl.envs.tasks import CONFIGS, DEFAULT_FR_ROD, TASKS, Task, make_task, team_slices, wrap_angle
+from swarm_rl.envs.tasks import Task, task_class, wrap_angle
 
 __all__ = ["SwarmEnv", "make_env", "PHYSICS_PRESETS"]
 
@@ -31,18 +30,18 @@ PHYSICS_PRESETS = ("reference", "experiment")
 
 def make_env(task: str, *, n_agents: int, num_envs: int = 1, seed: int | None = None,
              **options) -> "SwarmEnv":
-    """Build a :class:`SwarmEnv` for ``task`` ("rotation", "transport" or "multi_rod").
+    """Build a :class:`SwarmEnv` for the task named ``task`` ("rotation", "transport",
+    "multi_rod": :data:`swarm_rl.envs.tasks.TASKS`).
 
     Options are the task config's fields (:class:`~swarm_rl.envs.tasks.RotationConfig`,
     ``TransportConfig``, ``MultiRodConfig``: ``max_steps``, ``obstacles``, ``arena``,
     ``success``, ``n_rods``, ``group_map``, ...), ``physics`` (the preset, "reference" or
-    "experiment") and any :class:`~swarm_rl.envs.physics.PhysicsParams` field (``fr_rod``
-    defaults to the task's value of MODEL.md §8). An unknown task or option is a ValueError
-    listing the valid ones.
+    "experiment") and any :class:`~swarm_rl.envs.physics.PhysicsParams` field (the task's
+    ``physics_defaults``, e.g. ``fr_rod`` of MODEL.md §8, apply unless given). An unknown task
+    or option is a ValueError listing the valid ones.
     """
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; valid tasks: {list(TASKS)}")
-    config_cls = CONFIGS[task]
+    cls = task_class(task)
+    config_cls = cls.config_class
     config_names = set(config_cls.option_names())
     physics_names = {f.name for f in dataclasses.fields(PhysicsParams)} - {"name"}
     unknown = sorted(set(options) - config_names - physics_names - {"physics"})
@@ -53,11 +52,11 @@ def make_env(task: str, *, n_agents: int, num_envs: int = 1, seed: int | None = 
     preset = options.pop("physics", "reference")
     if preset not in PHYSICS_PRESETS:
         raise ValueError(f"physics must be one of {list(PHYSICS_PRESETS)}, got {preset!r}")
-    overrides = {k: options.pop(k) for k in list(options) if k in physics_names}
-    overrides.setdefault("fr_rod", DEFAULT_FR_ROD[task])
+    overrides = {**cls.physics_defaults,
+                 **{k: options.pop(k) for k in list(options) if k in physics_names}}
     params = getattr(PhysicsParams, preset)(**overrides)
     config = config_cls(n_agents=n_agents, **options)
-    return SwarmEnv(make_task(task, config, params.rod_length_um, params.n_beads), params,
+    return SwarmEnv(cls(config, params.rod_length_um, params.n_beads), params,
                     num_envs=num_envs, seed=seed)
 
 
@@ -99,11 +98,8 @@ class SwarmEnv(EnvBase):
         self.num_envs = num_envs
         self.n_agents = task.config.n_agents
         self.n_rods = task.n_rods
-        multi_groups = task.name == "multi_rod" and task.config.group_map == "teams"
-        slices = team_slices(task.teams) if multi_groups else [slice(0, self.n_agents)]
-        names = [f"team{r}" for r in range(len(slices))] if multi_groups else [K.AGENTS]
-        self.group_map = {name: list(range(sl.start, sl.stop)) for name, sl in zip(names, slices)}
-        self._groups = list(zip(names, slices))
+        self._groups = task.agent_groups()  # [(name, robot slice)]
+        self.group_map = {name: list(range(sl.start, sl.stop)) for name, sl in self._groups}
         self._has_obstacles = task.n_obstacles > 0
         self._see_obstacles = self._has_obstacles and task.config.obstacle_vision
         self._sense_in_obs = task.has_sense and task.config.sense_in_obs
@@ -180,13 +176,10 @@ class SwarmEnv(EnvBase):
 
     def sim_model(self, n_substeps: int | None = None) -> SimModel:
         """The re-simulation model matching this env's physics and scoring; with ``n_substeps``
-        the cheaper model of the same action duration in that many longer substeps (issue 4:
-        50 substeps agree with the exact model to a correlation of 0.99998)."""
-        options = {}
-        if self.task.name == "transport":
-            options = dict(success=self.config.success, success_dist_um=self.config.success_dist_um)
-        params = self.params if n_substeps is None else coarse_params(self.params, n_substeps)
-        return SimModel(params, self.task.name, **options)
+        the cheaper model of the same action duration in that many longer substeps
+        (``PhysicsParams.coarse_params``). Recipes inject ``SimModelFactory`` instead."""
+        params = self.params if n_substeps is None else self.params.coarse_params(n_substeps)
+        return SimModel(params, self.task)
 
     # ------------------------------------------------------------------ reset
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

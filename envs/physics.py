@@ -18,11 +18,9 @@ import numpy as np
 from swarm_rl.envs import kernels
 from swarm_rl.envs import lockstep as _lockstep
 from swarm_rl.envs.noise import draw_keys
+from swarm_rl.keys import N_ACTIONS  # 0 stationary, 1 forward, 2 left (CCW), 3 right (CW)
 
 __all__ = ["PhysicsParams", "StepInfo", "step", "N_ACTIONS"]
-
-N_ACTIONS = 4
-"""0 stationary, 1 forward, 2 turn left (CCW, +theta), 3 turn right (CW, -theta)."""
 
 
 @dataclass(frozen=True)
@@ -150,6 +148,15 @@ class PhysicsParams:
         """A copy with some fields changed (unknown names are an error)."""
         return self._preset(self.name, dataclasses.asdict(self), overrides)
 
+    def coarse_params(self, n_substeps: int) -> "PhysicsParams":
+        """The same action duration in ``n_substeps`` longer substeps: the physics of a cheaper
+        re-simulation model for counterfactual credit (its agreement with the exact model is
+        measured by ``benchmarks/credit.py``)."""
+        if isinstance(n_substeps, bool) or not isinstance(n_substeps, (int, np.integer)) or n_substeps < 1:
+            raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
+        duration = self.dt_s * self.n_substeps
+        return self.replace(dt_s=duration / int(n_substeps), n_substeps=int(n_substeps))
+
     # ------------------------------------------------------------------ derived constants
     @property
     def action_duration_s(self) -> float:
@@ -274,10 +281,15 @@ def _lockstep_groups(robots, rods, obst) -> np.ndarray | None:
         same &= (obst[1:] == obst[:-1]).all(axis=(1, 2))
     if not same.any():
         return None
-    run_starts = np.concatenate([[0], np.flatnonzero(~same) + 1, [w]])
-    if (np.diff(run_starts) < _lockstep.MIN_LANES).all():
-        return None
+    return _groups_of_runs(np.concatenate([[0], np.flatnonzero(~same) + 1, [w]]))
+
+
+def _groups_of_runs(run_starts: np.ndarray) -> np.ndarray | None:
+    """Lock-step group boundaries from the boundaries (S + 1,) of runs of worlds that share
+    their start state (see :func:`_lockstep_groups`); None when no run has MIN_LANES worlds."""
     lengths = np.diff(run_starts)
+    if (lengths < _lockstep.MIN_LANES).all():
+        return None
     # groups run in parallel: keep at least as many as there are threads where runs allow it
     max_lanes = _lockstep.MAX_LANES
     if (-(-lengths // max_lanes)).sum() < numba.get_num_threads():
@@ -290,6 +302,22 @@ def _lockstep_groups(robots, rods, obst) -> np.ndarray | None:
         n_groups = -(-(b - a) // max_lanes)
         starts.extend(a + ((b - a) * np.arange(1, n_groups + 1)) // n_groups)
     return np.asarray(starts, dtype=np.int64)
+
+
+def _given_runs(runs, robots, rods, obst) -> np.ndarray:
+    """Check the caller's runs of shared start states (S + 1,): 0 first, W last, increasing, and
+    (a cheap check of the layout, not of every world) each run's last world equal to its first."""
+    w = robots.shape[0]
+    starts = np.asarray(runs)
+    if (starts.ndim != 1 or len(starts) < 2 or not np.issubdtype(starts.dtype, np.integer)
+            or starts[0] != 0 or starts[-1] != w or (np.diff(starts) < 1).any()):
+        raise ValueError(f"same_start_runs must be increasing integer run boundaries from 0 to W = {w}, "
+                         f"got {runs!r}")
+    first, last = starts[:-1], starts[1:] - 1
+    if not ((robots[first] == robots[last]).all() and (rods[first] == rods[last]).all()
+            and (obst[first] == obst[last]).all()):
+        raise ValueError("same_start_runs: a run's worlds do not share their start state")
+    return starts.astype(np.int64)
 
 
 def _as_state(name: str, value, ndim: int, last: int) -> np.ndarray:
@@ -308,7 +336,7 @@ def _as_state(name: str, value, ndim: int, last: int) -> np.ndarray:
 
 def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator | None = None,
          present=None, obstacles=None, *, noise_keys=None, return_info: bool = False,
-         lockstep: bool = True):
+         lockstep: bool = True, same_start_runs=None):
     """Advance W independent worlds by one action (``params.n_substeps`` substeps).
 
     Args:
@@ -328,6 +356,10 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
             (the counterfactual re-simulations of one real step) in lock-step groups of up to
             ``lockstep.MAX_LANES``, vectorised across worlds (``swarm_rl.envs.lockstep``). The
             result is bit-for-bit the same either way; False forces one world at a time.
+        same_start_runs: (S + 1,) boundaries of the runs of consecutive worlds that the caller
+            built from one start state each (e.g. a credit model's virtual and one-robot-removed
+            worlds, env by env): lock-step groups are cut from these runs without comparing
+            every world's state. None: found by comparison.
 
     Returns:
         New arrays ``(robots, rods)`` (float64), or ``(robots, rods, info)``. Inputs are never
@@ -382,7 +414,10 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
         keys = np.zeros(w, dtype=np.uint64)
         noisy = False
     capped = np.zeros(w, dtype=np.int64)
-    starts = _lockstep_groups(robots, rods, obst) if lockstep and w > 1 else None
+    starts = None
+    if lockstep and w > 1:
+        starts = (_lockstep_groups(robots, rods, obst) if same_start_runs is None
+                  else _groups_of_runs(_given_runs(same_start_runs, robots, rods, obst)))
     if starts is not None:
         # groups differ in cost (how many worlds, how many contacts): hand them out one by one
         with numba.parallel_chunksize(1):

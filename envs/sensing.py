@@ -15,6 +15,7 @@ import numpy as np
 from numba import njit, prange
 
 from swarm_rl.envs.simd import wide
+from swarm_rl.envs.tasks import segment_points  # bead positions (MODEL.md §1.2), shared with scoring
 
 __all__ = [
     "observe",
@@ -456,13 +457,6 @@ def _robots_rods(robots, rods):
     return robots, rods
 
 
-def _segment_points(poses, spacing, n_beads):
-    """poses (..., 3) centre x, y, angle -> (..., n_beads, 2) axis points (MODEL.md §1.2)."""
-    offsets = (np.arange(n_beads) - 0.5 * (n_beads - 1)) * spacing  # (M,)
-    axis = np.stack([np.cos(poses[..., 2]), np.sin(poses[..., 2])], axis=-1)  # (..., 2)
-    return poses[..., None, :2] + offsets[:, None] * axis[..., None, :]
-
-
 def _check_cones(cones, cone_angle):
     if isinstance(cones, bool) or not isinstance(cones, numbers.Integral):
         raise TypeError(f"cones must be an int, got {type(cones).__name__}")
@@ -538,10 +532,10 @@ def rod_beads(rods, rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarra
     centre + (j - (n_beads - 1) / 2) * d * (cos phi, sin phi), d = rod_length_um / (n_beads - 1).
     Returns float64 (W, R, n_beads, 2).
     """
-    spacing = _bead_geometry(rod_length_um, n_beads)
+    _bead_geometry(rod_length_um, n_beads)  # validates
     rods = _real_array("rods", rods, ("W", "R", 3))
     _check_finite("rods", rods)
-    return _segment_points(rods, spacing, n_beads)
+    return segment_points(rods, float(rod_length_um), n_beads)
 
 
 def rod_distance(robots, rods, rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarray:

@@ -1,8 +1,8 @@
-"""Task definitions: configs, start configurations, targets, obstacles, performance and success.
+"""Task definitions: one class per task (configs, start states, scoring, defaults), by name.
 
 Sits between the physics engine and the TorchRL env (``swarm_rl.envs.env``): everything here is
 plain numpy, so the env, the re-simulation model (``swarm_rl.envs.model``) and the rig backend
-score a step with the same functions (MODEL.md §1.4, §4.1, §4.5, §5, §8).
+score a step with the same task classes (MODEL.md §1.4, §4.1, §4.5, §5, §8).
 W = worlds, N = robots, R = rods, M = rod beads, K = obstacle points.
 """
 
@@ -11,25 +11,25 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Literal, get_args
+from collections.abc import Mapping
+from typing import ClassVar, Literal, get_args
 
 import numpy as np
 
+from swarm_rl.angles import wrap_angle  # re-exported: the tasks' angle convention
+
 __all__ = [
     "TASKS", "ObstacleLayout", "SuccessCriterion", "RotationConfig", "TransportConfig",
-    "MultiRodConfig", "TaskConfig", "StartState", "Task", "make_task", "DEFAULT_FR_ROD",
+    "MultiRodConfig", "TaskConfig", "StartState", "Task", "RotationTask", "TransportTask",
+    "MultiRodTask", "task_class", "make_task",
     "wrap_angle", "segment_points", "rotation_performance", "signed_rotation",
     "target_distance", "transport_performance", "task_performance", "transport_success", "multi_rod_performance",
     "start_grid", "obstacle_layout", "team_slices",
 ]
 
-TASKS = ("rotation", "transport", "multi_rod")
 ObstacleLayout = Literal["random", "wall", "wall_close", "target_inside_tube", "target_across_tube"]
 SuccessCriterion = Literal["mean", "every"]
 GroupMap = Literal["all", "teams"]
-
-DEFAULT_FR_ROD = {"rotation": 4.0, "transport": 3.0, "multi_rod": 4.0}
-"""Per-task rod drag multiplier ``fr_rod`` (MODEL.md §8), used unless the caller overrides it."""
 
 SUCCESS_DIST_UM = {"mean": 8.0, "every": 6.0}
 """Default success thresholds: the paper's mean < 8 um, the authors' code's every segment < 6 um."""
@@ -179,8 +179,6 @@ class MultiRodConfig(_SwarmConfig):
 
 
 TaskConfig = RotationConfig | TransportConfig | MultiRodConfig
-CONFIGS: dict[str, type] = {"rotation": RotationConfig, "transport": TransportConfig,
-                            "multi_rod": MultiRodConfig}
 
 
 def _check_int(cfg, name: str, low: int, high: int | None = None) -> None:
@@ -214,12 +212,6 @@ def _check_literal(cfg, name: str, literal, optional: bool = False) -> None:
 
 
 # ---------------------------------------------------------------------------------- geometry
-def wrap_angle(t):
-    """Wrap angles into [-pi, pi): t -> (t/2pi - floor(t/2pi + 1/2)) 2pi (MODEL.md §3.2)."""
-    t = np.asarray(t, dtype=np.float64)
-    return (t / (2.0 * np.pi) - np.floor(t / (2.0 * np.pi) + 0.5)) * 2.0 * np.pi
-
-
 def segment_points(poses, rod_length_um: float, n_beads: int) -> np.ndarray:
     """Points of rigid segments (rods or targets): (..., 3) poses (X, Y, phi) -> (..., M, 2).
 
@@ -288,22 +280,11 @@ def transport_success(rods, target, criterion: SuccessCriterion = "mean",
 
 def task_performance(task: str, rods_before, rods_after, *, target=None, sense=None,
                      rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarray:
-    """Performance of one step per rod for ``task`` (MODEL.md §4.1): (W, R, 3) x2 -> (W, R).
-
-    rotation: |wrap(dphi)|; transport: V(before) - V(after), needs target (W, 3); multi_rod:
-    signed rotation times sense, needs sense (W, R).
-    """
-    if task == "rotation":
-        return rotation_performance(rods_before, rods_after)
-    if task == "transport":
-        if target is None:
-            raise ValueError("transport performance needs target (W, 3)")
-        return transport_performance(rods_before, rods_after, target, rod_length_um, n_beads)
-    if task == "multi_rod":
-        if sense is None:
-            raise ValueError("multi_rod performance needs sense (W, R)")
-        return multi_rod_performance(rods_before, rods_after, sense)
-    raise ValueError(f"unknown task {task!r}; valid tasks: {list(TASKS)}")
+    """Performance of one step per rod for the task named ``task`` (MODEL.md §4.1): (W, R, 3) x2
+    -> (W, R); see :meth:`Task.step_performance` of its class (transport needs target (W, 3),
+    multi_rod sense (W, R))."""
+    return task_class(task).step_performance(rods_before, rods_after, target=target, sense=sense,
+                                             rod_length_um=rod_length_um, n_beads=n_beads)
 
 
 # ---------------------------------------------------------------------------------- start states
@@ -394,57 +375,126 @@ class StartState:
 
 
 # ---------------------------------------------------------------------------------- tasks
-class Task:
-    """A task: what the start looks like and how a step is scored. Built by :func:`make_task`.
+TASKS: dict[str, type[Task]] = {}
+"""The task classes by name, in registration order (a subclass of :class:`Task` that sets
+``name`` registers itself)."""
 
-    Attributes: ``name``, ``config``, ``n_rods``, ``has_target``, ``has_sense``, ``terminates``
-    (episodes end on success), ``n_obstacles`` (K, 0 without obstacles), ``teams`` (sizes) and
-    ``team`` ((N,) int64 team index of each robot).
+
+class Task:
+    """One task (VMAS scenario style): its config, start states, scoring and defaults.
+
+    A subclass sets the class attributes below and implements :meth:`start` and
+    :meth:`step_performance` (and :meth:`step_success` if it ``terminates``); setting ``name``
+    registers it in :data:`TASKS`. The env, the credit model and the rig backend score a step
+    with the same methods: plain numpy on (W, ...) arrays, W worlds.
+
+    Instance attributes: ``config``, ``rod_length_um``, ``n_beads``, ``n_rods`` (R), ``teams``
+    (team sizes; one team for single-rod tasks), ``team`` ((N,) int64 team = rod of each robot),
+    ``n_obstacles`` (K, 0 without obstacles).
     """
 
-    def __init__(self, name: str, config: TaskConfig, rod_length_um: float = 96.0,
-                 n_beads: int = 60):
-        self.name = name
+    name: ClassVar[str]
+    """Registry name, the first argument of ``make_env``."""
+    config_class: ClassVar[type[_SwarmConfig]]
+    """The task's frozen config class (its fields are the env options)."""
+    physics_defaults: ClassVar[Mapping[str, float]] = {}
+    """PhysicsParams fields this task sets unless the caller overrides them (MODEL.md §8)."""
+    training_defaults_by_reward: ClassVar[Mapping[str, Mapping[str, float]]] = {}
+    """The authors' ``gamma`` and ``lr_critic`` per reward scheme (MODEL.md §6.4), for
+    ``PPOConfig.resolve``."""
+    scoring_options: ClassVar[tuple[str, ...]] = ()
+    """Config fields that :meth:`step_success` takes as options."""
+    has_target: ClassVar[bool] = False
+    """A target segment is part of the state (``("state", "target")``)."""
+    has_sense: ClassVar[bool] = False
+    """A commanded rotation sense per rod is part of the state (``("state", "sense")``)."""
+    terminates: ClassVar[bool] = False
+    """Episodes end on success (:meth:`success`)."""
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if "name" in cls.__dict__:
+            if cls.name in TASKS:
+                raise ValueError(f"task name {cls.name!r} is taken by {TASKS[cls.name].__name__}")
+            TASKS[cls.name] = cls
+
+    def __init__(self, config: _SwarmConfig, rod_length_um: float = 96.0, n_beads: int = 60):
+        if not isinstance(config, self.config_class):
+            raise TypeError(f"task {self.name!r} needs a {self.config_class.__name__}, got "
+                            f"{type(config).__name__}")
         self.config = config
         self.rod_length_um = float(rod_length_um)
         self.n_beads = int(n_beads)
-        self.n_rods = config.n_rods if name == "multi_rod" else 1
-        self.has_target = name == "transport"
-        self.has_sense = name == "multi_rod"
-        self.terminates = name == "transport"
-        self.teams = config.teams if name == "multi_rod" else (config.n_agents,)
+        self.teams = self._team_sizes()
+        self.n_rods = len(self.teams)
         self.team = np.repeat(np.arange(len(self.teams)), self.teams).astype(np.int64)
         self._layout = (obstacle_layout(config.obstacles, rod_length_um, n_beads)
                         if config.obstacles is not None else None)
         self.n_obstacles = 0 if self._layout is None else len(self._layout[0])
-        self.rod_spacing_um = self._rod_spacing() if name == "multi_rod" else 0.0
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.config})"
+
+    def _team_sizes(self) -> tuple[int, ...]:
+        """Robots per rod (one team per rod): all robots at the one rod by default."""
+        return (self.config.n_agents,)
+
+    # ------------------------------------------------------------------ defaults
+    @classmethod
+    def training_defaults(cls, reward: str) -> dict[str, float]:
+        """``{"gamma": ..., "lr_critic": ...}`` of the authors' configs for this task and
+        ``reward`` (MODEL.md §6.4), for ``PPOConfig.resolve``."""
+        if reward not in cls.training_defaults_by_reward:
+            raise ValueError(f"task {cls.name!r} has no training defaults for reward {reward!r}; "
+                             f"known: {sorted(cls.training_defaults_by_reward)}")
+        return dict(cls.training_defaults_by_reward[reward])
+
+    def agent_groups(self) -> list[tuple[str, slice]]:
+        """The TorchRL agent groups: (name, robot index range), in robot order."""
+        return [("agents", slice(0, self.config.n_agents))]
 
     # ------------------------------------------------------------------ scoring
+    @classmethod
+    def step_performance(cls, rods_before, rods_after, *, target=None, sense=None,
+                         rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarray:
+        """Performance of one step per rod (MODEL.md §4.1): rods (W, R, 3) before and after,
+        target (W, 3), sense (W, R) where the task has them -> (W, R) float64."""
+        raise NotImplementedError
+
+    @classmethod
+    def step_success(cls, rods, *, target, rod_length_um: float = 96.0, n_beads: int = 60,
+                     **options) -> np.ndarray:
+        """Whether the task is done on the post-step rods (W, R, 3): (W,) bool; ``options`` are
+        the :attr:`scoring_options`. Only for tasks that terminate."""
+        raise ValueError(f"task {cls.name!r} has no success criterion (it does not terminate)")
+
     def performance(self, rods_before, rods_after, *, target=None, sense=None) -> np.ndarray:
-        """Performance of one step per rod (MODEL.md §4.1): -> (W, R) float64."""
-        return task_performance(self.name, rods_before, rods_after, target=target, sense=sense,
-                                rod_length_um=self.rod_length_um, n_beads=self.n_beads)
+        """:meth:`step_performance` with this task's rod geometry: -> (W, R) float64."""
+        return self.step_performance(rods_before, rods_after, target=target, sense=sense,
+                                     rod_length_um=self.rod_length_um, n_beads=self.n_beads)
 
     def success(self, rods, *, target) -> np.ndarray:
-        """Transport success on the post-step rods (MODEL.md §4.5): -> (W,) bool."""
-        if self.name != "transport":
-            raise ValueError(f"task {self.name!r} has no success criterion (transport only)")
-        return transport_success(rods, target, self.config.success, self.config.success_dist_um,
-                                 self.rod_length_um, self.n_beads)
+        """:meth:`step_success` with this task's config and rod geometry: -> (W,) bool."""
+        options = {name: getattr(self.config, name) for name in self.scoring_options}
+        return self.step_success(rods, target=target, rod_length_um=self.rod_length_um,
+                                 n_beads=self.n_beads, **options)
 
     # ------------------------------------------------------------------ start configurations
     def start(self, rng: np.random.Generator) -> StartState:
-        """A seeded start configuration (MODEL.md §5, §1.4): robots on the start grid around
-        the vertical rod, the target 50 um away in a random direction and orientation."""
-        if self.name == "multi_rod":
-            return self._start_multi_rod(rng)
+        """A seeded start configuration (MODEL.md §5, §1.4)."""
+        raise NotImplementedError
+
+
+class _SingleRodTask(Task):
+    """One vertical rod at the origin, robots on the start grid around it, optional obstacles."""
+
+    def start(self, rng: np.random.Generator) -> StartState:
+        """Robots on the start grid around the vertical rod (MODEL.md §5), shifted with the
+        obstacle layout (§1.4); the target, if any, from :meth:`_target`."""
         robots = start_grid(self.config.n_agents, rng)
         rods = np.array([[0.0, 0.0, np.pi / 2]])
-        target = obstacles = None
-        if self.has_target:
-            beta, alpha = rng.uniform(-np.pi, np.pi, size=2)
-            dist = self.config.target_distance_um
-            target = np.array([dist * np.cos(beta), dist * np.sin(beta), alpha])
+        target = self._target(rng)
+        obstacles = None
         if self._layout is not None:
             points, robot_shift, rod_shift, layout_target = self._layout
             obstacles = points.copy()
@@ -455,7 +505,97 @@ class Task:
                           if layout_target is None else layout_target.copy())
         return StartState(robots, rods, target, obstacles)
 
-    def _start_multi_rod(self, rng: np.random.Generator) -> StartState:
+    def _target(self, rng: np.random.Generator) -> np.ndarray | None:
+        return None
+
+
+class RotationTask(_SingleRodTask):
+    """Rotate the rod (MODEL.md §4.1 mode 3): performance |wrap(dphi)| per action."""
+
+    name = "rotation"
+    config_class = RotationConfig
+    physics_defaults = {"fr_rod": 4.0}
+    training_defaults_by_reward = {"counterfactual": {"gamma": 0.99, "lr_critic": 1e-3},
+                                   "team": {"gamma": 0.999, "lr_critic": 1e-3},
+                                   "torque": {"gamma": 0.999, "lr_critic": 0.1}}
+
+    @classmethod
+    def step_performance(cls, rods_before, rods_after, *, target=None, sense=None,
+                         rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarray:
+        return rotation_performance(rods_before, rods_after)
+
+
+class TransportTask(_SingleRodTask):
+    """Bring the rod onto a target segment (mode 7): performance V(before) - V(after); the
+    episode ends on success (MODEL.md §4.5). The authors ran it with counterfactual credit only;
+    the other rewards take the same training defaults."""
+
+    name = "transport"
+    config_class = TransportConfig
+    physics_defaults = {"fr_rod": 3.0}
+    training_defaults_by_reward = {r: {"gamma": 0.999, "lr_critic": 5e-6}
+                                   for r in ("counterfactual", "team", "torque")}
+    scoring_options = ("success", "success_dist_um")
+    has_target = True
+    terminates = True
+
+    def _target(self, rng: np.random.Generator) -> np.ndarray:
+        """The target ``target_distance_um`` from the rod centre in a random direction, at a
+        random orientation (MODEL.md §5)."""
+        beta, alpha = rng.uniform(-np.pi, np.pi, size=2)
+        dist = self.config.target_distance_um
+        return np.array([dist * np.cos(beta), dist * np.sin(beta), alpha])
+
+    @classmethod
+    def step_performance(cls, rods_before, rods_after, *, target=None, sense=None,
+                         rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarray:
+        if target is None:
+            raise ValueError("transport performance needs target (W, 3)")
+        return transport_performance(rods_before, rods_after, target, rod_length_um, n_beads)
+
+    @classmethod
+    def step_success(cls, rods, *, target, rod_length_um: float = 96.0, n_beads: int = 60,
+                     success: SuccessCriterion = "mean", success_dist_um: float | None = None
+                     ) -> np.ndarray:
+        return transport_success(rods, target, success, success_dist_um, rod_length_um, n_beads)
+
+
+class MultiRodTask(Task):
+    """Rotate R rods at once, each in its commanded sense, one team per rod (the paper's Fig. 7):
+    performance = signed rotation times the sense, per rod. The authors had no such runs; the
+    training defaults are rotation's with counterfactual credit."""
+
+    name = "multi_rod"
+    config_class = MultiRodConfig
+    physics_defaults = {"fr_rod": 4.0}
+    training_defaults_by_reward = {r: {"gamma": 0.99, "lr_critic": 1e-3}
+                                   for r in ("counterfactual", "team", "torque")}
+    has_sense = True
+
+    def __init__(self, config: MultiRodConfig, rod_length_um: float = 96.0, n_beads: int = 60):
+        super().__init__(config, rod_length_um, n_beads)
+        self.rod_spacing_um = self._rod_spacing()
+
+    def _team_sizes(self) -> tuple[int, ...]:
+        return self.config.teams
+
+    def agent_groups(self) -> list[tuple[str, slice]]:
+        """One ``"agents"`` group, or with ``group_map="teams"`` one group per team,
+        ``"team0"``, ``"team1"``, ..."""
+        if self.config.group_map != "teams":
+            return super().agent_groups()
+        return [(f"team{r}", sl) for r, sl in enumerate(team_slices(self.teams))]
+
+    @classmethod
+    def step_performance(cls, rods_before, rods_after, *, target=None, sense=None,
+                         rod_length_um: float = 96.0, n_beads: int = 60) -> np.ndarray:
+        if sense is None:
+            raise ValueError("multi_rod performance needs sense (W, R)")
+        return multi_rod_performance(rods_before, rods_after, sense)
+
+    def start(self, rng: np.random.Generator) -> StartState:
+        """Rods side by side on the x axis, each team on its start grid around its rod; the
+        senses as configured or drawn per episode."""
         cfg = self.config
         centres = (np.arange(cfg.n_rods) - (cfg.n_rods - 1) / 2.0) * self.rod_spacing_um
         rods = np.stack([centres, np.zeros(cfg.n_rods), np.full(cfg.n_rods, np.pi / 2)], axis=-1)
@@ -481,11 +621,14 @@ class Task:
         return spacing
 
 
+def task_class(name: str) -> type[Task]:
+    """The registered :class:`Task` class called ``name`` (a ValueError lists the valid ones)."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {list(TASKS)}")
+    return TASKS[name]
+
+
 def make_task(name: str, config: TaskConfig, rod_length_um: float = 96.0,
               n_beads: int = 60) -> Task:
     """The :class:`Task` for ``name`` ("rotation", "transport", "multi_rod") and its config."""
-    if name not in CONFIGS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {list(TASKS)}")
-    if not isinstance(config, CONFIGS[name]):
-        raise TypeError(f"task {name!r} needs a {CONFIGS[name].__name__}, got {type(config).__name__}")
-    return Task(name, config, rod_length_um, n_beads)
+    return task_class(name)(config, rod_length_um, n_beads)

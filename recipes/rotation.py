@@ -11,51 +11,24 @@ directory (``tensorboard --logdir runs``). Wiring only: the algorithm is ``swarm
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Annotated, Literal
+from dataclasses import dataclass
 
 import tyro
 
-from swarm_rl.training import PPOConfig, TrainConfig
+# Only the torch-free configs before parsing, so that --help stays fast.
+from swarm_rl.config import PPOConfig, RecipeConfig, TrainConfig
 
 
 @dataclass(frozen=True)
-class RotationRecipeConfig:
+class RotationRecipeConfig(RecipeConfig):
     """Rotation task: reward the swarm for the rod's |dphi| per action."""
 
-    reward: Literal["counterfactual", "team", "torque"] = "counterfactual"
-    """Reward scheme: counterfactual credit (the paper's), the team reward, or the hand-made torque reward."""
-    n_agents: int = 30
-    """Swarm size N."""
-    physics: Literal["reference", "experiment"] = "reference"
-    """Physics preset: the authors' model, or the lab-calibrated one."""
     episode_length: int = 370
     """Actions per training episode (the paper: 370)."""
-    credit_scale: float = 10.0
-    """Counterfactual credit prefactor (the authors' CR_prefact)."""
-    credit_substeps: int | None = None
-    """Substeps of the counterfactual re-simulation model; None = the exact physics. 50 agrees
-    with the exact credits to a correlation of 0.99998 at a fraction of the cost
-    (benchmarks/credit.py)."""
-    run_dir: Path | None = None
-    """Run directory; None = runs/rotation/<reward>-<algorithm>-n<N>-seed<seed>."""
-    resume: bool = False
-    """Continue the run in run_dir from its checkpoint (counters, optimisers, RNG)."""
     final_eval_episodes: int = 10
     """Evaluation after training: episodes (the paper: 10), written to eval.json / eval.csv."""
     final_eval_steps: int = 1000
     """Evaluation after training: actions per episode (the paper: 1000)."""
-    final_eval_envs: int = 5
-    """Evaluation after training: envs simulated together."""
-    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
-    """Training loop, PPO, networks, collection, logging (flags without a prefix)."""
-
-    def __post_init__(self) -> None:
-        for name in ("n_agents", "episode_length", "final_eval_episodes", "final_eval_steps",
-                     "final_eval_envs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 PRESETS = {
@@ -77,22 +50,36 @@ PRESETS = {
 }
 
 
-def main(args: list[str] | None = None) -> dict:
-    """Parse the CLI (a preset name, then overrides), train, evaluate; returns the eval summary."""
-    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="rotation.py")
-    from swarm_rl.envs import make_env  # imported after parsing, so --help stays fast
+def parse(args: list[str] | None = None) -> RotationRecipeConfig:
+    """The CLI: a preset name, then overrides."""
+    return tyro.extras.overridable_config_cli(PRESETS, args=args, prog="rotation.py")
+
+
+def run(cfg: RotationRecipeConfig) -> dict:
+    """Train, then evaluate; returns the eval summary."""
+    from swarm_rl.envs import make_env
+    from swarm_rl.envs.model import SimModelFactory
+    from swarm_rl.envs.tasks import task_class
     from swarm_rl.run import train_and_evaluate
 
     env_options = {"n_agents": cfg.n_agents, "physics": cfg.physics, "max_steps": cfg.episode_length}
     return train_and_evaluate("rotation", cfg, make_env, env_options,
-                              report=("abs_omega", "rod_distance", "torque", "touch_fraction"))
+                              report=("abs_omega", "rod_distance", "torque", "touch_fraction"),
+                              training_defaults=task_class("rotation").training_defaults(cfg.reward),
+                              model_factory=SimModelFactory(cfg.credit_substeps))
+
+
+def main(args: list[str] | None = None) -> dict:
+    """Parse the CLI, train, evaluate; returns the eval summary."""
+    return run(parse(args))
 
 
 if __name__ == "__main__":
+    config = parse()
     from swarm_rl.checkpoint import CheckpointError
     from swarm_rl.training import NonFiniteError
 
     try:
-        main()
+        run(config)
     except (NonFiniteError, CheckpointError, FileExistsError) as e:
         sys.exit(f"error: {e}")

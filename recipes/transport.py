@@ -13,55 +13,31 @@ directory (``tensorboard --logdir runs``). Wiring only: the algorithm is ``swarm
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Annotated, Literal
+from dataclasses import dataclass
+from typing import Literal
 
 import tyro
 
-from swarm_rl.training import PPOConfig, TrainConfig
+# Only the torch-free configs before parsing, so that --help stays fast.
+from swarm_rl.config import PPOConfig, RecipeConfig, TrainConfig
 
 
 @dataclass(frozen=True)
-class TransportRecipeConfig:
+class TransportRecipeConfig(RecipeConfig):
     """Transport task: the target segment lies 50 um away in a random direction and orientation;
     episodes end on success."""
 
-    reward: Literal["counterfactual", "team", "torque"] = "counterfactual"
-    """Reward scheme: counterfactual credit (the paper's), the team reward, or the hand-made torque reward."""
-    n_agents: int = 30
-    """Swarm size N."""
-    physics: Literal["reference", "experiment"] = "reference"
-    """Physics preset: the authors' model, or the lab-calibrated one."""
     episode_length: int = 1000
     """Maximum actions per training episode (the paper's training episodes: Poisson(1000))."""
     success: Literal["mean", "every"] = "mean"
     """Success criterion: mean segment distance < 8 um (the paper's text) or every segment
     < 6 um (the authors' code)."""
-    credit_scale: float = 10.0
-    """Counterfactual credit prefactor (the authors' CR_prefact)."""
-    credit_substeps: int | None = None
-    """Substeps of the counterfactual re-simulation model; None = the exact physics. 50 agrees
-    with the exact credits to a correlation of 0.99998 at a fraction of the cost
-    (benchmarks/credit.py)."""
-    run_dir: Path | None = None
-    """Run directory; None = runs/transport/<reward>-<algorithm>-n<N>-seed<seed>."""
-    resume: bool = False
-    """Continue the run in run_dir from its checkpoint (counters, optimisers, RNG)."""
     final_eval_episodes: int = 100
     """Evaluation after training: episodes (the paper: 100), written to eval.json / eval.csv."""
     final_eval_steps: int = 3000
     """Evaluation after training: maximum actions per episode (the paper: 3000)."""
     final_eval_envs: int = 10
     """Evaluation after training: envs simulated together."""
-    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
-    """Training loop, PPO, networks, collection, logging (flags without a prefix)."""
-
-    def __post_init__(self) -> None:
-        for name in ("n_agents", "episode_length", "final_eval_episodes", "final_eval_steps",
-                     "final_eval_envs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 _PPO = PPOConfig(gamma=0.995)  # longer episodes than rotation's
@@ -89,24 +65,38 @@ PRESETS = {
 }
 
 
-def main(args: list[str] | None = None) -> dict:
-    """Parse the CLI (a preset name, then overrides), train, evaluate; returns the eval summary."""
-    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="transport.py")
-    from swarm_rl.envs import make_env  # imported after parsing, so --help stays fast
+def parse(args: list[str] | None = None) -> TransportRecipeConfig:
+    """The CLI: a preset name, then overrides."""
+    return tyro.extras.overridable_config_cli(PRESETS, args=args, prog="transport.py")
+
+
+def run(cfg: TransportRecipeConfig) -> dict:
+    """Train, then evaluate; returns the eval summary."""
+    from swarm_rl.envs import make_env
+    from swarm_rl.envs.model import SimModelFactory
+    from swarm_rl.envs.tasks import task_class
     from swarm_rl.run import train_and_evaluate
 
     env_options = {"n_agents": cfg.n_agents, "physics": cfg.physics, "max_steps": cfg.episode_length,
                    "success": cfg.success}
     return train_and_evaluate("transport", cfg, make_env, env_options,
                               report=("success", "time_to_success", "length", "rod_distance",
-                                      "touch_fraction"))
+                                      "touch_fraction"),
+                              training_defaults=task_class("transport").training_defaults(cfg.reward),
+                              model_factory=SimModelFactory(cfg.credit_substeps))
+
+
+def main(args: list[str] | None = None) -> dict:
+    """Parse the CLI, train, evaluate; returns the eval summary."""
+    return run(parse(args))
 
 
 if __name__ == "__main__":
+    config = parse()
     from swarm_rl.checkpoint import CheckpointError
     from swarm_rl.training import NonFiniteError
 
     try:
-        main()
+        run(config)
     except (NonFiniteError, CheckpointError, FileExistsError) as e:
         sys.exit(f"error: {e}")

@@ -4,7 +4,8 @@ They sit between the env and the collector. Each is a TorchRL ``Transform`` over
 it reads the pre-step state from the root TensorDict and the post-step state from the next one,
 writes ``("agents", "reward")`` and keeps the env's own reward under ``("agents", "team_reward")``.
 The physics model used for re-simulation is injected (:class:`ResimModel`), never taken from the
-env, so the same transform runs on the simulator and on the rig.
+env: the transform asks it for the performances of a :class:`CounterfactualRequest` (one start
+state per env, these candidate removals), so the same transform runs on the simulator and the rig.
 """
 
 from __future__ import annotations
@@ -21,13 +22,15 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from swarm_rl import keys as K
+from swarm_rl.angles import wrap_angle
 
 __all__ = [
     "ResimModel",
+    "CounterfactualRequest",
+    "CounterfactualWorlds",
     "CreditConfig",
     "CreditResult",
     "counterfactual_credit",
-    "coarse_params",
     "CounterfactualCredit",
     "TeamReward",
     "TorqueReward",
@@ -53,29 +56,127 @@ COMPUTED = (K.CREDIT, "computed")  # bool [B]: re-simulations ran (not success, 
 _TWO_PI = 2.0 * math.pi
 
 
+@dataclass(frozen=True)
+class CounterfactualRequest:
+    """What the credit transform asks a model for, for one step of A envs (those with credit to
+    compute): each env's start state and the candidate removals. numpy arrays; N robots, R rods,
+    K obstacle points, C removals.
+
+    The model answers with the performance (MODEL.md §4.1) of each env's *virtual* world (the
+    real step re-run noiselessly, or with the real step's noise under ``noise_keys``) and of each
+    removal's world (the same with one robot removed or passive); see :class:`ResimModel`.
+    """
+
+    robots: np.ndarray
+    """(A, N, 3) float64: the pre-step robots, x_um, y_um, theta_rad."""
+    rods: np.ndarray
+    """(A, R, 3) float64: the pre-step rods, X_um, Y_um, phi_rad."""
+    actions: np.ndarray
+    """(A, N) int64: the actions the physics ran."""
+    present: np.ndarray
+    """(A, N) bool: robots in the world (absent robots take no part)."""
+    removed_env: np.ndarray
+    """(C,) int64: the env (index into A) of each removal, ascending."""
+    removed_robot: np.ndarray
+    """(C,) int64: the robot of each removal (present in its env)."""
+    removal: Removal = "remove"
+    """``"remove"``: the robot leaves the world; ``"passive"``: it stays with action 0."""
+    obstacles: np.ndarray | None = None
+    """(A, K, 2) float64 fixed points, um, or None."""
+    target: np.ndarray | None = None
+    """(A, 3) float64 target segment (transport), or None."""
+    sense: np.ndarray | None = None
+    """(A, R) commanded rotation sense per rod (multi-rod), or None."""
+    noise_keys: np.ndarray | None = None
+    """(A,) the real step's noise keys to replay (uint64, or their int64 view), or None:
+    noiseless re-simulations."""
+
+    def __post_init__(self) -> None:
+        a, n = self.present.shape
+        if self.robots.shape[:2] != (a, n) or self.actions.shape != (a, n) or self.rods.shape[0] != a:
+            raise ValueError(f"CounterfactualRequest: robots {self.robots.shape}, rods "
+                             f"{self.rods.shape}, actions {self.actions.shape} and present "
+                             f"{self.present.shape} must agree on (A, N)")
+        if self.removed_env.shape != self.removed_robot.shape or self.removed_env.ndim != 1:
+            raise ValueError("CounterfactualRequest: removed_env and removed_robot must be (C,) each")
+        if len(self.removed_env) and (np.diff(self.removed_env) < 0).any():
+            raise ValueError("CounterfactualRequest: removed_env must be ascending")
+        if self.removal not in get_args(Removal):
+            raise ValueError(f"removal must be one of {get_args(Removal)}, got {self.removal!r}")
+
+    @property
+    def n_worlds(self) -> int:
+        """A virtual worlds plus C removal worlds."""
+        return len(self.present) + len(self.removed_env)
+
+    def worlds(self) -> CounterfactualWorlds:
+        """The request laid out as W = A + C worlds, env by env (each env's virtual world, then
+        its removals), so that worlds sharing a start state are adjacent."""
+        n_env = len(self.present)
+        counts = np.bincount(self.removed_env, minlength=n_env) + 1  # (A,) worlds per env
+        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)  # (A + 1,)
+        env_of = np.repeat(np.arange(n_env), counts)  # (W,)
+        virtual = np.zeros(len(env_of), bool)
+        virtual[starts[:-1]] = True
+        rows = np.flatnonzero(~virtual)  # removal c's world (removals are in env order)
+        present = self.present[env_of]  # fancy indexing copies
+        actions = np.asarray(self.actions[env_of], np.int64)
+        if self.removal == "remove":
+            present[rows, self.removed_robot] = False
+        else:
+            actions[rows, self.removed_robot] = 0
+        sel = (lambda a: None if a is None else np.ascontiguousarray(a[env_of]))
+        return CounterfactualWorlds(
+            robots=np.ascontiguousarray(self.robots[env_of], dtype=np.float64),
+            rods=np.ascontiguousarray(self.rods[env_of], dtype=np.float64),
+            actions=actions, present=present, obstacles=sel(self.obstacles),
+            target=sel(self.target), sense=sel(self.sense), noise_keys=sel(self.noise_keys),
+            env_starts=starts, virtual_rows=starts[:-1], removal_rows=rows)
+
+
+@dataclass(frozen=True)
+class CounterfactualWorlds:
+    """A :class:`CounterfactualRequest` as W = A + C worlds, env by env (``request.worlds()``):
+    the arrays of the request with W in place of A, and where each world sits."""
+
+    robots: np.ndarray  # (W, N, 3) float64
+    rods: np.ndarray  # (W, R, 3) float64
+    actions: np.ndarray  # (W, N) int64: a passive removal's robot set to 0
+    present: np.ndarray  # (W, N) bool: a removed robot set to False
+    obstacles: np.ndarray | None  # (W, K, 2)
+    target: np.ndarray | None  # (W, 3)
+    sense: np.ndarray | None  # (W, R)
+    noise_keys: np.ndarray | None  # (W,)
+    env_starts: np.ndarray
+    """(A + 1,) int64: env a's worlds are rows env_starts[a] .. env_starts[a + 1] - 1, all from
+    its one start state."""
+    virtual_rows: np.ndarray  # (A,) int64: each env's virtual world
+    removal_rows: np.ndarray  # (C,) int64: each removal's world
+
+    def split(self, performance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-world performance (W, R) -> (virtual (A, R), removals (C, R)), float64."""
+        perf = np.asarray(performance, np.float64).reshape(len(self.present), -1)
+        return perf[self.virtual_rows], perf[self.removal_rows]
+
+
 @runtime_checkable
 class ResimModel(Protocol):
     """A model of the physics that the credit transform re-simulates with (the sim's ``SimModel``,
-    or the rig backend's own). Arrays are numpy float64; W = worlds, N robots, R rods, K obstacles.
+    or the rig backend's own). Arrays are numpy; A envs, C removals, R rods, W worlds.
     """
 
     records_noise: bool
-    """Whether ``simulate(..., noise_keys=...)`` replays the noise of a recorded real step."""
+    """Whether the model replays the noise of a recorded real step (``request.noise_keys``)."""
 
-    def simulate(self, robots: np.ndarray, rods: np.ndarray, actions: np.ndarray, *,
-                 present: np.ndarray | None = None, obstacles: np.ndarray | None = None,
-                 noise_keys: np.ndarray | None = None) -> np.ndarray:
-        """One action from robots (W, N, 3), rods (W, R, 3), actions (W, N), present (W, N) bool,
-        obstacles (W, K, 2); noiseless when ``noise_keys`` (W,) is None. Returns rods (W, R, 3)."""
-        ...
-
-    def performance(self, rods_before: np.ndarray, rods_after: np.ndarray, *,
-                    target: np.ndarray | None = None, sense: np.ndarray | None = None) -> np.ndarray:
-        """The task performance (MODEL.md §4.1) of each rod, (W, R)."""
+    def counterfactual_performance(self, request: CounterfactualRequest
+                                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Performance of every env's virtual world (A, R) and of every removal's world (C, R),
+        float64, scored as the env scores a real step. ``request.worlds()`` gives the worlds
+        laid out env by env for a model that simulates them in one batch."""
         ...
 
     def success(self, rods: np.ndarray, *, target: np.ndarray) -> np.ndarray:
-        """Whether the transport target is reached, (W,) bool."""
+        """Whether the transport target is reached on rods (W, 1, 3), (W,) bool."""
         ...
 
 
@@ -135,17 +236,6 @@ def _replace(config, overrides: dict):
     return dataclasses.replace(config, **overrides)
 
 
-def coarse_params(params, n_substeps: int):
-    """A cheaper re-simulation model's physics: the same action duration in ``n_substeps`` longer
-    substeps. ``params`` is any frozen params object with ``dt_s``, ``n_substeps`` and ``replace``
-    (the sim's ``PhysicsParams``); build the model from the result, e.g.
-    ``SimModel(coarse_params(params, 100), task)``."""
-    if isinstance(n_substeps, bool) or not isinstance(n_substeps, int) or n_substeps < 1:
-        raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
-    duration = params.dt_s * params.n_substeps
-    return params.replace(dt_s=duration / n_substeps, n_substeps=n_substeps)
-
-
 # ------------------------------------------------------------------------------------------------
 # The batched counterfactual computation (numpy; the transform only marshals TensorDicts)
 
@@ -160,7 +250,7 @@ class CreditResult:
     candidates: np.ndarray  # bool (B, N)
     rescaled: np.ndarray  # bool (B, R)
     computed: np.ndarray  # bool (B,)
-    n_worlds: int  # worlds sent to model.simulate (0: no call)
+    n_worlds: int  # worlds asked of the model: virtual + removals (0: no call)
 
 
 def counterfactual_credit(model: ResimModel, config: CreditConfig, *, robots, rods, actions,
@@ -172,7 +262,8 @@ def counterfactual_credit(model: ResimModel, config: CreditConfig, *, robots, ro
     ran; present (B, N) bool; performance (B, R) the real step's P; candidates, touch (B, N) bool on
     the post-step state; team (B, N) int rod index (None: rod 0); success (B,) bool; obstacles
     (B, K, 2), target (B, 3), sense (B, R), noise_keys (B,) as the model takes them. All
-    re-simulations (B_active virtual + one per candidate) go to ``model.simulate`` in one call.
+    re-simulations (B_active virtual + one per candidate) go to the model in one
+    :class:`CounterfactualRequest`.
     """
     n_env, n_rob = present.shape
     present = present.astype(bool)
@@ -183,19 +274,19 @@ def counterfactual_credit(model: ResimModel, config: CreditConfig, *, robots, ro
     active = ~success & (np.where(present, actions, 0).sum(-1) > 0)  # §4.2 steps 1-2
     cand = np.asarray(candidates, bool) & present & active[:, None]
 
-    # Pack worlds: first the virtual world of each active env, then one per candidate.
+    # One start state per active env, one removal per candidate: the model packs the worlds.
     env_a = np.flatnonzero(active)  # (A,)
-    cand_b, cand_i = np.nonzero(cand)  # (C,), (C,)
+    cand_b, cand_i = np.nonzero(cand)  # (C,), (C,): env-major, so ascending in env
     n_a, n_c = len(env_a), len(cand_b)
-    env_of = np.concatenate([env_a, cand_b])  # (W,) env of each world
     p_virtual = np.zeros_like(perf)
     p_cand = np.zeros(n_c)
-    if len(env_of):
-        perf_w = _resimulate(model, config, env_of, cand_i, n_a, robots=robots, rods=rods,
-                             actions=actions, present=present, obstacles=obstacles, target=target,
-                             sense=sense, noise_keys=noise_keys)  # (W, R)
-        p_virtual[env_a] = perf_w[:n_a]
-        p_cand = perf_w[n_a:][np.arange(n_c), team[cand_b, cand_i]]
+    if n_a:
+        request = _request(config, env_a, cand_b, cand_i, robots=robots, rods=rods,
+                           actions=actions, present=present, obstacles=obstacles, target=target,
+                           sense=sense, noise_keys=noise_keys)
+        perf_v, perf_c = model.counterfactual_performance(request)  # (A, R), (C, R)
+        p_virtual[env_a] = np.asarray(perf_v, np.float64).reshape(n_a, -1)
+        p_cand = np.asarray(perf_c, np.float64).reshape(n_c, -1)[np.arange(n_c), team[cand_b, cand_i]]
 
     credit, fallback, p_without = _credit(perf, p_virtual, p_cand, cand, cand_b, cand_i, team,
                                           config.guard_ratio)
@@ -207,7 +298,7 @@ def counterfactual_credit(model: ResimModel, config: CreditConfig, *, robots, ro
     reward = np.where(success[:, None], config.success_reward, reward)
     reward = np.where(present, reward, 0.0)
     rescaled = ~fallback & active[:, None]
-    return CreditResult(reward, p_virtual, p_without, cand, rescaled, active, len(env_of))
+    return CreditResult(reward, p_virtual, p_without, cand, rescaled, active, n_a + n_c)
 
 
 def _credit(perf, p_virtual, p_cand, cand, cand_b, cand_i, team, guard_ratio):
@@ -232,28 +323,11 @@ def _credit(perf, p_virtual, p_cand, cand, cand_b, cand_i, team, guard_ratio):
     return credit, fallback, p_without
 
 
-def _resimulate(model, config, env_of, cand_i, n_a, *, robots, rods, actions, present, obstacles,
-                target, sense, noise_keys) -> np.ndarray:
-    """Run the W packed worlds in one ``model.simulate`` call; returns their performance (W, R).
-
-    The worlds go to the model env by env (each env's virtual world, then its candidates'), so
-    that worlds sharing a start state are adjacent: the engine runs such runs in lock-step
-    (``swarm_rl.envs.lockstep``), with results identical to any other order.
-    """
-    order = np.argsort(env_of, kind="stable")  # virtual worlds come first in env_of
-    inverse = np.empty_like(order)
-    inverse[order] = np.arange(len(order))
-    rows = inverse[n_a:]  # candidate c's world, in model order
-    env_of = env_of[order]
-    robots_w = np.ascontiguousarray(robots[env_of], dtype=np.float64)  # (W, N, 3)
-    rods_w = np.ascontiguousarray(rods[env_of], dtype=np.float64)  # (W, R, 3)
-    present_w = present[env_of]  # fancy indexing copies
-    actions_w = np.asarray(actions[env_of], np.int64)
-    if config.removal == "remove":
-        present_w[rows, cand_i] = False
-    else:
-        actions_w[rows, cand_i] = 0
-    sel = (lambda a: None if a is None else np.ascontiguousarray(a[env_of]))
+def _request(config, env_a, cand_b, cand_i, *, robots, rods, actions, present, obstacles,
+             target, sense, noise_keys) -> CounterfactualRequest:
+    """The :class:`CounterfactualRequest` of the active envs ``env_a`` (A,) and the candidates
+    (``cand_b``, ``cand_i``) (C,), the candidates' envs as indices into ``env_a``."""
+    sel = (lambda a: None if a is None else np.asarray(a)[env_a])
     keys = None
     if config.noise == "replay":
         if noise_keys is None:
@@ -261,10 +335,12 @@ def _resimulate(model, config, env_of, cand_i, n_a, *, robots, rods, actions, pr
         keys = sel(noise_keys)
         if not keys.any():  # key 0 marks a noiseless real step (the env's convention)
             keys = None
-    rods_after = model.simulate(robots_w, rods_w, actions_w, present=present_w,
-                                obstacles=sel(obstacles), noise_keys=keys)
-    perf = model.performance(rods_w, rods_after, target=sel(target), sense=sel(sense))
-    return np.asarray(perf, np.float64).reshape(len(env_of), -1)[inverse]
+    return CounterfactualRequest(
+        robots=np.asarray(robots, np.float64)[env_a], rods=np.asarray(rods, np.float64)[env_a],
+        actions=np.asarray(actions)[env_a], present=present[env_a],
+        removed_env=np.searchsorted(env_a, cand_b).astype(np.int64),
+        removed_robot=cand_i.astype(np.int64), removal=config.removal, obstacles=sel(obstacles),
+        target=sel(target), sense=sel(sense), noise_keys=keys)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -376,8 +452,8 @@ class CounterfactualCredit(_RewardTransform):
 
     Per step: the success reward for all (transport, target reached); zeros when every present
     robot chose "stationary"; otherwise one noiseless re-simulation of the whole swarm (P^v) and
-    one per candidate robot without it (P^{\\i}), all B envs packed into a single
-    ``model.simulate`` call over W = B_active + candidates worlds, then c_i = P (P^v - P^{\\i})/P^v
+    one per candidate robot without it (P^{\\i}), all B envs in a single request to the model
+    (:class:`CounterfactualRequest`: W = B_active + candidates worlds), then c_i = P (P^v - P^{\\i})/P^v
     (or P - P^{\\i} under the authors' guard) and r_i = scale c_i (+ touch bonus in transport).
     In the multi-rod task every robot is credited on its own team's rod, and the authors' guard
     (defined for one rod) applies per env and rod.
@@ -390,19 +466,19 @@ class CounterfactualCredit(_RewardTransform):
     ``"credit"`` statistics ``n_candidates``, ``p_virtual``, ``rescaled``, ``computed``.
 
     Args:
-        model: the physics model to re-simulate with (:class:`ResimModel`): the env's own
-            (``env.sim_model()``, exact) or a cheaper one, e.g. built from
-            :func:`coarse_params` (the credit is rescaled by P / P^v, so the model need not be
-            exact over one action; ``benchmarks/credit.py`` measures the agreement).
+        model: the physics model to re-simulate with (:class:`ResimModel`), injected by the
+            caller: the simulator's exact model or a cheaper one in fewer substeps (the credit
+            is rescaled by P / P^v, so the model need not be exact over one action;
+            ``benchmarks/credit.py`` measures the agreement), or the rig backend's.
         config: a :class:`CreditConfig`; keyword ``options`` override its fields.
-        group: the agent group holding every robot.
+        group: the agent group holding every robot, or the groups, in the env's order.
     """
 
     def __init__(self, model: ResimModel, config: CreditConfig | None = None, *,
                  group: str | tuple[str, ...] = K.AGENTS, **options) -> None:
         super().__init__(group)
         if not isinstance(model, ResimModel):
-            raise TypeError("model must provide records_noise, simulate(), performance() and "
+            raise TypeError("model must provide records_noise, counterfactual_performance() and "
                             f"success() (the ResimModel protocol), got {type(model).__name__}")
         config = _replace(config if config is not None else CreditConfig(), options)
         if config.noise == "replay" and not model.records_noise:
@@ -560,8 +636,7 @@ class TorqueReward(_RewardTransform):
         rods_before = _np(tensordict.get(K.RODS)).astype(np.float64)
         team = _team(self, tensordict, next_tensordict, robots.shape[:2])
         rod = np.take_along_axis(rods_after, team[..., None], 1)  # (B, N, 3): each robot's rod
-        t = (rods_after[..., 2] - rods_before[..., 2]) / _TWO_PI
-        turns = t - np.floor(t + 0.5)  # signed rotation in turns, [-0.5, 0.5)  (B, R)
+        turns = wrap_angle(rods_after[..., 2] - rods_before[..., 2]) / _TWO_PI  # (B, R), turns
         theta = robots[..., 2]
         tau = (np.cos(theta) * (rod[..., 1] - robots[..., 1])
                - np.sin(theta) * (rod[..., 0] - robots[..., 0]))  # (B, N), um

@@ -6,6 +6,9 @@ training loop read them. B = envs, N = robots, R = rods, K = obstacle points.
 
 from __future__ import annotations
 
+N_ACTIONS = 4
+"""Actions per robot: 0 stay, 1 forward, 2 turn left (CCW), 3 turn right (CW)."""
+
 AGENTS = "agents"
 """Default agent group (one group holding every robot)."""
 
@@ -37,3 +40,14 @@ SUCCESS = "success"  # bool [B, 1]: transport target reached
 
 # Credit statistics written by credit transforms (root, batch [B]).
 CREDIT = "credit"
+
+
+def agent_groups(action_spec) -> tuple[str, ...]:
+    """The agent groups of an env, in the env's order: the top-level entries of its (full)
+    action spec that hold an ``"action"`` (``("agents",)``, or ``("team0", "team1", ...)``)."""
+    nested = set(action_spec.keys(True))
+    groups = tuple(k for k in action_spec.keys() if isinstance(k, str) and (k, ACTION) in nested)
+    if not groups:
+        raise ValueError(f"the action spec holds no agent group with an {ACTION!r} entry: "
+                         f"{sorted(map(str, nested))}")
+    return groups

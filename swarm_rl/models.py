@@ -10,18 +10,15 @@ is why these are plain per-robot MLPs broadcast over the robot dimension).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
-
 import torch
-from tensordict.nn import InteractionType, TensorDictModule
+from tensordict.nn import (InteractionType, TensorDictModule, TensorDictModuleBase,
+                            TensorDictSequential)
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor
 
 from swarm_rl import keys as K
-
-N_ACTIONS = 4
-"""0 stay, 1 forward, 2 left (CCW), 3 right (CW)."""
+from swarm_rl.config import ModelConfig
+from swarm_rl.keys import N_ACTIONS
 
 OBS_KEY = (K.AGENTS, K.OBSERVATION)
 ACTION_KEY = (K.AGENTS, K.ACTION)
@@ -29,31 +26,6 @@ LOGITS_KEY = (K.AGENTS, "logits")
 LOG_PROB_KEY = (K.AGENTS, "action_log_prob")
 VALUE_KEY = (K.AGENTS, "state_value")
 PRESENT_KEY = (K.AGENTS, K.PRESENT)
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Network shapes and initialisation, shared by the actor and the critics."""
-
-    hidden: tuple[int, ...] = (32, 16, 16)
-    """Hidden layer widths of the per-robot MLPs (the paper's 32-16-16)."""
-    activation: Literal["relu", "tanh"] = "relu"
-    """Hidden activation (the paper's ReLU)."""
-    init: Literal["glorot", "torch"] = "glorot"
-    """Weight initialisation: "glorot" = Glorot-uniform weights and zero biases (Keras defaults,
-    as the authors had, MODEL.md §6.1); "torch" = PyTorch's Linear defaults."""
-    pool_embedding: int = 16
-    """MAPPO critic: width of the per-robot embedding that is mean-pooled over the swarm."""
-
-    def __post_init__(self) -> None:
-        if not self.hidden or any(int(h) <= 0 for h in self.hidden):
-            raise ValueError(f"hidden must be a non-empty tuple of positive widths, got {self.hidden!r}")
-        if self.activation not in ("relu", "tanh"):
-            raise ValueError(f"activation must be 'relu' or 'tanh', got {self.activation!r}")
-        if self.init not in ("glorot", "torch"):
-            raise ValueError(f"init must be 'glorot' or 'torch', got {self.init!r}")
-        if self.pool_embedding <= 0:
-            raise ValueError(f"pool_embedding must be positive, got {self.pool_embedding}")
 
 
 class UniformBonusCategorical(torch.distributions.Categorical):
@@ -100,10 +72,11 @@ def _check_obs_dim(obs_dim: int) -> int:
     return obs_dim
 
 
-def make_logits_module(obs_dim: int, cfg: ModelConfig = ModelConfig()) -> TensorDictModule:
-    """Per-robot MLP ``("agents", "observation")`` [*, N, obs] -> ``("agents", "logits")`` [*, N, 4]."""
+def make_logits_module(obs_dim: int, cfg: ModelConfig = ModelConfig(), *,
+                       group: str = K.AGENTS) -> TensorDictModule:
+    """Per-robot MLP ``(group, "observation")`` [*, N, obs] -> ``(group, "logits")`` [*, N, 4]."""
     net = _maybe_init(_mlp(_check_obs_dim(obs_dim), N_ACTIONS, cfg), cfg)
-    return TensorDictModule(net, in_keys=[OBS_KEY], out_keys=[LOGITS_KEY])
+    return TensorDictModule(net, in_keys=[(group, K.OBSERVATION)], out_keys=[(group, "logits")])
 
 
 def make_policy(
@@ -112,25 +85,45 @@ def make_policy(
     *,
     logits_module: TensorDictModule | None = None,
     distribution_class: type[torch.distributions.Distribution] = torch.distributions.Categorical,
+    group: str = K.AGENTS,
 ) -> ProbabilisticActor:
-    """Shared per-robot stochastic policy: ``("agents", "observation")`` -> ``("agents", "action")``.
+    """Shared per-robot stochastic policy: ``(group, "observation")`` -> ``(group, "action")``.
 
-    Writes ``("agents", "logits")`` and the sampled action's ``("agents", "action_log_prob")``.
-    Pass ``logits_module`` to build a second actor over the same weights (the loss's actor with
-    ``UniformBonusCategorical``).
+    Writes ``(group, "logits")`` and the sampled action's ``(group, "action_log_prob")``.
+    Pass ``logits_module`` (reading and writing the same group's keys) to build a second actor
+    over the same weights (the loss's actor with ``UniformBonusCategorical``).
     """
-    module = make_logits_module(obs_dim, cfg) if logits_module is None else logits_module
+    module = make_logits_module(obs_dim, cfg, group=group) if logits_module is None else logits_module
     return ProbabilisticActor(
         module=module,
-        in_keys={"logits": LOGITS_KEY},
-        out_keys=[ACTION_KEY],
+        in_keys={"logits": (group, "logits")},
+        out_keys=[(group, K.ACTION)],
         distribution_class=distribution_class,
         return_log_prob=True,
-        log_prob_key=LOG_PROB_KEY,
+        log_prob_key=(group, "action_log_prob"),
         # Sample by default (the authors sampled in training and evaluation alike); collectors
         # and evaluate() set the exploration type explicitly anyway.
         default_interaction_type=InteractionType.RANDOM,
     )
+
+
+def logits_module(policy: ProbabilisticActor) -> TensorDictModule:
+    """The logits module (the weights) of a policy built by :func:`make_policy`."""
+    return policy.module[0]
+
+
+def group_policy(policy: ProbabilisticActor, env) -> TensorDictModuleBase:
+    """``policy`` (the shared per-robot policy of the ``"agents"`` group) acting on every agent
+    group of ``env`` (``swarm_rl.keys.agent_groups``): ``policy`` itself for one ``"agents"``
+    group, else one actor per group over the same weights (e.g. the multi-rod task's
+    ``"team0"``, ``"team1"``, ... with ``group_map="teams"``), run in the env's group order."""
+    groups = K.agent_groups(env.full_action_spec)
+    if groups == (K.AGENTS,):
+        return policy
+    net = logits_module(policy).module
+    actors = [make_policy(0, logits_module=TensorDictModule(
+        net, in_keys=[(g, K.OBSERVATION)], out_keys=[(g, "logits")]), group=g) for g in groups]
+    return TensorDictSequential(*actors)
 
 
 class PooledCritic(nn.Module):

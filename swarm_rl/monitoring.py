@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDictBase
 
 from swarm_rl import keys as K
+from swarm_rl.angles import wrap_axis_angle  # a rod turns far less than pi/2 per action
 
 _NEXT = "next"
 
@@ -26,16 +27,17 @@ def _get(td: TensorDictBase, key):
     return td.get(key, None)
 
 
-def _wrap_half_pi(angle: torch.Tensor) -> torch.Tensor:
-    """Wrap to [-pi/2, pi/2): a rod is symmetric under phi -> phi + pi, and one action turns it
-    far less than pi/2, so this undoes any wrap the env applies to phi."""
-    return torch.remainder(angle + math.pi / 2, math.pi) - math.pi / 2
-
-
-def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim=-1) -> torch.Tensor:
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim: int | None = None) -> torch.Tensor:
+    """Mean of ``x`` over the entries where ``mask`` (bool, x's leading dims) is True, along
+    ``dim`` (None: over everything); 0 where no entry is. The mask gains trailing dims to
+    broadcast (e.g. [B, N] for a [B, N, 1] loss)."""
     if mask is None:
-        return x.mean(dim)
-    m = mask.to(x.dtype)
+        return x.mean() if dim is None else x.mean(dim)
+    while mask.ndim < x.ndim:
+        mask = mask.unsqueeze(-1)
+    m = mask.to(x.dtype).expand_as(x)
+    if dim is None:
+        return (x * m).sum() / m.sum().clamp_min(1.0)
     return (x * m).sum(dim) / m.sum(dim).clamp_min(1.0)
 
 
@@ -56,14 +58,14 @@ def transition_metrics(td: TensorDictBase) -> dict[str, torch.Tensor]:
     rods0, rods1 = _get(td, K.RODS), _get(nxt, K.RODS)
     present = _get(nxt, (K.AGENTS, K.PRESENT))
     if rods0 is not None and rods1 is not None:
-        out["abs_omega"] = _wrap_half_pi(rods1[..., 2] - rods0[..., 2]).abs().double().mean(-1)
+        out["abs_omega"] = wrap_axis_angle(rods1[..., 2] - rods0[..., 2]).abs().double().mean(-1)
     robots = _get(nxt, K.ROBOTS)
     dist = _get(nxt, (K.AGENTS, K.ROD_DISTANCE))
     if dist is not None:
-        out["rod_distance"] = _masked_mean(dist.double(), present)
+        out["rod_distance"] = masked_mean(dist.double(), present, -1)
     elif robots is not None and rods1 is not None:
         d = (robots[..., None, :2] - rods1[..., None, :, :2]).norm(dim=-1).amin(-1)  # [*, N]
-        out["rod_centre_distance"] = _masked_mean(d.double(), present)
+        out["rod_centre_distance"] = masked_mean(d.double(), present, -1)
     if robots is not None and rods1 is not None:
         r = robots[..., :2] - rods1[..., :1, :2]  # [*, N, 2] relative to rod 0's centre
         u = torch.stack([robots[..., 2].cos(), robots[..., 2].sin()], -1)
@@ -76,11 +78,11 @@ def transition_metrics(td: TensorDictBase) -> dict[str, torch.Tensor]:
         out["performance"] = perf.double().mean(-1)
     touch = _get(nxt, (K.AGENTS, K.TOUCH))
     if touch is not None:
-        out["touch_fraction"] = _masked_mean(touch.double(), present)
+        out["touch_fraction"] = masked_mean(touch.double(), present, -1)
     for name, key in (("reward", K.REWARD), ("team_reward", K.TEAM_REWARD)):
         value = _get(nxt, (K.AGENTS, key))
         if value is not None:
-            out[name] = _masked_mean(value.squeeze(-1).double(), present)
+            out[name] = masked_mean(value.squeeze(-1).double(), present, -1)
     return out
 
 
@@ -124,7 +126,7 @@ class EpisodeTracker:
         nxt = batch.get(_NEXT)
         reward = nxt.get((K.AGENTS, K.REWARD)).squeeze(-1).double()  # [B, T, N]
         present = _get(nxt, (K.AGENTS, K.PRESENT))
-        reward = _masked_mean(reward, present)  # [B, T]
+        reward = masked_mean(reward, present, -1)  # [B, T]
         done = nxt.get("done").reshape(reward.shape)
         success = _get(nxt, K.SUCCESS)
         B, T = reward.shape

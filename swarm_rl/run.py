@@ -8,6 +8,7 @@ rig env or ``recipes/evaluate.py``.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 from tensordict.nn import TensorDictModule
@@ -51,33 +52,40 @@ def load_run(path: str | os.PathLike, *, expect: dict[str, Any] | None = None) -
 
 
 def train_and_evaluate(task: str, cfg, make_env, env_options: dict[str, Any],
-                       report: tuple[str, ...]) -> dict[str, float]:
-    """A recipe's whole job: train ``task`` with ``cfg`` (a recipe config: ``reward``,
-    ``n_agents``, ``credit_scale``, ``credit_substeps``, ``run_dir``, ``resume``,
-    ``final_eval_*`` and ``train``), then evaluate the final policy into ``run_dir/eval.*``.
+                       report: tuple[str, ...], *, training_defaults: Mapping[str, float],
+                       model_factory=None) -> dict[str, float]:
+    """A recipe's whole job: train ``task`` with ``cfg`` (a :class:`swarm_rl.config.RecipeConfig`),
+    then evaluate the final policy into ``run_dir/eval.*``.
 
-    ``make_env(task, **options, num_envs=, seed=)`` is injected by the recipe (the core never
-    imports the env). Prints a one-line summary of the ``report`` metrics; returns the summary.
+    Injected by the recipe (the core never imports the env): ``make_env(task, **options,
+    num_envs=, seed=)``; ``training_defaults``, the task's ``gamma``/``lr_critic`` for the reward
+    (``Task.training_defaults(reward)``), filling what ``cfg.train.ppo`` leaves at None;
+    ``model_factory`` (``env -> model``), the credit transform's physics model (needed by the
+    counterfactual reward). Prints a one-line summary of the ``report`` metrics; returns the
+    summary.
     """
     import dataclasses
     import functools
     from pathlib import Path
 
     from swarm_rl.evaluation import evaluate_to_files, format_summary
+    from swarm_rl.models import group_policy
     from swarm_rl.training import RewardFactory, train
 
     tag = f"{cfg.reward}-{cfg.train.algorithm}-n{cfg.n_agents}-seed{cfg.train.seed}"
     run_dir = cfg.run_dir or Path("runs") / task / tag
     credit = {"scale": cfg.credit_scale} if cfg.reward == "counterfactual" else {}
-    train_cfg = dataclasses.replace(cfg.train, ppo=cfg.train.ppo.resolve(task, cfg.reward))
+    train_cfg = dataclasses.replace(cfg.train, ppo=cfg.train.ppo.resolve(training_defaults))
+    factory = RewardFactory(cfg.reward, credit,
+                            model_factory if cfg.reward == "counterfactual" else None)
     result = train(train_cfg, functools.partial(make_env, task, **env_options),
                    run_dir=run_dir, task=task, env_options=env_options,
-                   transform_factory=RewardFactory(cfg.reward, credit, cfg.credit_substeps),
-                   resume=cfg.resume, recipe_config=cfg)
+                   transform_factory=factory, resume=cfg.resume, recipe_config=cfg)
     eval_env = make_env(task, **{**env_options, "max_steps": cfg.final_eval_steps},
                         num_envs=min(cfg.final_eval_envs, cfg.final_eval_episodes),
                         seed=cfg.train.seed + 1)
-    summary = evaluate_to_files(load_run(run_dir).policy, eval_env, run_dir / "eval",
+    policy = group_policy(load_run(run_dir).policy, eval_env)
+    summary = evaluate_to_files(policy, eval_env, run_dir / "eval",
                                 episodes=cfg.final_eval_episodes, max_steps=cfg.final_eval_steps,
                                 info={"checkpoint": str(result.checkpoint), "counters": result.counters})
     print(f"{run_dir}: {result.counters['frames']} frames, {result.counters['episodes']} episodes; "

@@ -38,36 +38,46 @@ from torchrl.objectives.value import MultiAgentGAE
 
 from swarm_rl import keys as K
 from swarm_rl import checkpoint as ckpt
-from swarm_rl.models import (ACTION_KEY, LOG_PROB_KEY, OBS_KEY, PRESENT_KEY, VALUE_KEY,
-                             ModelConfig, UniformBonusCategorical, make_critic, make_policy)
+from swarm_rl.config import ModelConfig, PPOConfig, TrainConfig
+from swarm_rl.models import (ACTION_KEY, LOG_PROB_KEY, OBS_KEY, VALUE_KEY,
+                             UniformBonusCategorical, group_policy, make_critic,
+                             make_logits_module, make_policy)
+from swarm_rl.monitoring import masked_mean
 
 EnvFactory = Callable[..., EnvBase]
 """``env_factory(num_envs=..., seed=...) -> env``: builds one batched env (in this process or a
 worker), e.g. ``functools.partial(swarm_rl.envs.make_env, "rotation", n_agents=30)``. Must be
 picklable for worker processes (a module-level function or a partial of one)."""
 TransformFactory = Callable[[EnvBase], Any]
-"""``env -> Transform``: e.g. a credit transform built with ``model=env.sim_model()``."""
-
+"""``env -> Transform``: e.g. a credit transform built with a model for that env."""
+ModelFactory = Callable[[EnvBase], Any]
+"""``env -> model`` of the physics for the credit transform (a ``swarm_rl.credit.ResimModel``),
+injected by whoever builds the transform (the recipe): e.g. ``swarm_rl.envs.model.SimModelFactory()``
+for the simulator, or the rig backend's own. Must be picklable for worker processes."""
 
 
 @dataclass(frozen=True)
 class RewardFactory:
     """Picklable ``env -> transform`` for the reward schemes of ``swarm_rl.credit``
-    ("counterfactual", "team", "torque"); the counterfactual one re-simulates with
-    ``env.sim_model()``, the model the env itself exposes (``env.sim_model(resim_substeps)``, the
-    cheaper model in fewer longer substeps, when ``resim_substeps`` is set)."""
+    ("counterfactual", "team", "torque"), over every agent group of the env. The counterfactual
+    scheme re-simulates with ``model_factory(env)``, which the caller injects."""
 
     scheme: str
     options: Mapping[str, Any] = field(default_factory=dict)
-    resim_substeps: int | None = None
+    model_factory: ModelFactory | None = None
+
+    def __post_init__(self) -> None:
+        if self.scheme == "counterfactual" and self.model_factory is None:
+            raise ValueError("the 'counterfactual' reward needs model_factory (env -> model), e.g. "
+                             "swarm_rl.envs.model.SimModelFactory()")
 
     def __call__(self, env: EnvBase):
         from swarm_rl.credit import make_reward
 
-        model = None
-        if self.scheme == "counterfactual":
-            model = env.sim_model() if self.resim_substeps is None else env.sim_model(self.resim_substeps)
-        return make_reward(self.scheme, model=model, **dict(self.options))
+        model = self.model_factory(env) if self.scheme == "counterfactual" else None
+        groups = K.agent_groups(env.full_action_spec)
+        options = {"group": groups[0] if len(groups) == 1 else groups, **dict(self.options)}
+        return make_reward(self.scheme, model=model, **options)
 
 
 ADVANTAGE_KEY = (K.AGENTS, "advantage")
@@ -75,187 +85,6 @@ VALUE_TARGET_KEY = (K.AGENTS, "value_target")
 VALID_KEY = (K.AGENTS, "valid")
 _MC_ADVANTAGE_KEY = (K.AGENTS, "mc_advantage")
 _REWARD_KEY = (K.AGENTS, K.REWARD)
-
-# Per-task, per-reward discount and critic learning rate of the authors' configs (MODEL.md §6.4).
-_PAPER_GAMMA_LR_CRITIC = {
-    ("rotation", "counterfactual"): (0.99, 1e-3),
-    ("rotation", "team"): (0.999, 1e-3),
-    ("rotation", "torque"): (0.999, 0.1),
-    ("transport", "counterfactual"): (0.999, 5e-6),
-}
-
-
-@dataclass(frozen=True)
-class PPOConfig:
-    """PPO settings. ``PPOConfig()`` is the "default" preset: TorchRL-standard PPO (clip 0.2,
-    Shannon entropy bonus, GAE(0.95) lambda-returns, a few full-batch epochs, gradient clipping)
-    with the actor's learning rate raised to 1e-3 and 10 epochs per batch: tuned on rotation
-    with counterfactual credit, where env steps (the credit's re-simulations) cost far more
-    than updates, so squeezing more out of each batch pays. ``PPOConfig.paper()`` is
-    the authors' update (MODEL.md §6.3-6.4)."""
-
-    clip_epsilon: float = 0.2
-    """Ratio clip of the surrogate (the paper: 0.03)."""
-    bonus: Literal["entropy", "uniform"] = "entropy"
-    """Exploration bonus: "entropy" = Shannon entropy (TorchRL's); "uniform" = the authors'
-    -mean_a log pi(a|s) over all 4 actions (cross-entropy to uniform), computed exactly."""
-    bonus_coeff: float = 0.01
-    """Weight of the exploration bonus."""
-    gamma: float | None = 0.99
-    """Discount per action; None = the authors' value for the task and reward (MODEL.md §6.4),
-    filled in by ``resolve``."""
-    lmbda: float = 0.95
-    """GAE lambda of the advantages."""
-    critic_target: Literal["lambda_return", "discounted_return"] = "lambda_return"
-    """Critic regression target: GAE's lambda-return, or (the paper) the discounted Monte-Carlo
-    return bootstrapped with V at the end of the batch (MultiAgentGAE with lambda = 1)."""
-    bootstrap_terminal: bool = False
-    """Bootstrap with V(s_T) even at a termination (success), as the authors' code did."""
-    lr_actor: float = 1e-3
-    """Adam learning rate of the actor (the paper: 5e-4)."""
-    lr_critic: float | None = 1e-3
-    """Adam learning rate of the critic; None = the authors' value for the task and reward
-    (MODEL.md §6.4), filled in by ``resolve``."""
-    adam_eps: float = 1e-8
-    """Adam epsilon (the paper's Keras default: 1e-7)."""
-    actor_epochs: int = 10
-    """Passes over the batch for the actor (the paper: up to 50)."""
-    actor_minibatch: int | None = None
-    """Actor minibatch, in transitions (each holds all N robots); None = the full batch."""
-    kl_stop: float | None = None
-    """Stop the actor epochs once the approximate KL of the last epoch, measured before its step,
-    exceeds this (the paper: 1.5 x 0.02 = 0.03); None = never."""
-    critic_epochs: int = 10
-    """Passes over the batch for the critic (the paper: 1)."""
-    critic_minibatch: int | None = None
-    """Critic minibatch, in transitions; None = the full batch (the paper: Keras' 32 samples,
-    i.e. about one transition of 30 robots: 1)."""
-    normalize_advantage: bool = True
-    """Standardise advantages over all valid robot-steps of the batch."""
-    advantage_min_std: float = 0.0
-    """Standardise only if the advantages' std exceeds this (the paper: 0.01)."""
-    loss_critic_type: Literal["l2", "smooth_l1"] = "l2"
-    """Critic loss (the paper: mean squared error)."""
-    max_grad_norm: float | None = 1.0
-    """Gradient norm clip per optimiser step; None = no clipping (the paper)."""
-
-    def __post_init__(self) -> None:
-        _check(self.clip_epsilon > 0, "clip_epsilon must be > 0", self.clip_epsilon)
-        _check(self.bonus in ("entropy", "uniform"), "bonus must be 'entropy' or 'uniform'", self.bonus)
-        _check(self.gamma is None or 0 < self.gamma <= 1, "gamma must be in (0, 1]", self.gamma)
-        _check(0 <= self.lmbda <= 1, "lmbda must be in [0, 1]", self.lmbda)
-        _check(self.critic_target in ("lambda_return", "discounted_return"),
-               "critic_target must be 'lambda_return' or 'discounted_return'", self.critic_target)
-        _check(self.loss_critic_type in ("l2", "smooth_l1"), "loss_critic_type must be 'l2' or "
-               "'smooth_l1'", self.loss_critic_type)
-        for name in ("actor_epochs", "critic_epochs"):
-            _check(getattr(self, name) >= 1, f"{name} must be >= 1", getattr(self, name))
-        for name in ("actor_minibatch", "critic_minibatch"):
-            v = getattr(self, name)
-            _check(v is None or v >= 1, f"{name} must be None or >= 1", v)
-        _check(self.lr_actor > 0 and (self.lr_critic is None or self.lr_critic > 0),
-               "learning rates must be > 0", (self.lr_actor, self.lr_critic))
-
-    @property
-    def resolved(self) -> bool:
-        return self.gamma is not None and self.lr_critic is not None
-
-    def resolve(self, task: str, reward: str) -> PPOConfig:
-        """Fill ``gamma`` and ``lr_critic`` left at None with the authors' per-task, per-reward
-        values (MODEL.md §6.4). Combinations they never ran (transport with team or torque
-        rewards, multi-rod) take the transport and the rotation-CR values respectively."""
-        key = ("transport", "counterfactual") if task == "transport" else (task, reward)
-        gamma, lr_critic = _PAPER_GAMMA_LR_CRITIC.get(key, _PAPER_GAMMA_LR_CRITIC[
-            ("rotation", "counterfactual")])
-        return dataclasses.replace(self, gamma=self.gamma if self.gamma is not None else gamma,
-                                   lr_critic=self.lr_critic if self.lr_critic is not None
-                                   else lr_critic)
-
-    @classmethod
-    def paper(cls) -> PPOConfig:
-        """The authors' update (MODEL.md §6.3); ``gamma`` and ``lr_critic`` depend on the task
-        and reward (§6.4) and are filled in by ``resolve(task, reward)``."""
-        return cls(clip_epsilon=0.03, bonus="uniform", bonus_coeff=0.01, gamma=None, lmbda=0.97,
-                   critic_target="discounted_return", bootstrap_terminal=True, lr_actor=5e-4,
-                   lr_critic=None, adam_eps=1e-7, actor_epochs=50, actor_minibatch=None,
-                   kl_stop=1.5 * 0.02, critic_epochs=1, critic_minibatch=1,
-                   normalize_advantage=True, advantage_min_std=0.01, loss_critic_type="l2",
-                   max_grad_norm=None)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """One training run: algorithm, networks, PPO, collection, budget, logging, checkpoints."""
-
-    algorithm: Literal["ippo", "mappo"] = "ippo"
-    """"ippo": per-robot critic on the local observation (the authors'); "mappo": centralised
-    critic pooling over the swarm (valid for any N)."""
-    model: ModelConfig = field(default_factory=ModelConfig)
-    """Actor and critic networks."""
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    """PPO update."""
-    num_envs: int = 8
-    """Worlds simulated together in one batched env (per worker)."""
-    steps_per_batch: int = 60
-    """Actions per env between updates (the authors' train_pause: 60)."""
-    total_steps: int = 37_000
-    """Budget: env steps summed over all envs (the paper's 100 episodes x 370 actions = 37000)."""
-    collector: Literal["batched", "multisync", "distributed"] = "batched"
-    """"batched": one Collector over the batched env in this process; "multisync":
-    MultiSyncCollector with num_workers processes, each with its own batched env;
-    "distributed": TorchRL's distributed collectors (see distributed_backend)."""
-    num_workers: int = 2
-    """Worker processes / remote collectors for "multisync" and "distributed"."""
-    distributed_backend: Literal["distributed", "rpc", "ray"] = "distributed"
-    """Backend of collector="distributed": torch.distributed ("distributed"), torch RPC ("rpc")
-    or Ray ("ray", needs ray installed)."""
-    distributed_launcher: Literal["mp", "submitit"] = "mp"
-    """How "distributed"/"rpc" start their workers: "mp" = local processes; "submitit" = SLURM
-    jobs (needs submitit)."""
-    distributed_port: int | None = None
-    """TCP port of the distributed rendezvous; None = TorchRL's default."""
-    seed: int = 0
-    """Seed of torch, numpy, random and the envs (worker w gets its own derived seed)."""
-    torch_threads: int = 1
-    """torch intra-op threads of the learner (the networks are tiny)."""
-    checkpoint_every: int = 10
-    """Save a checkpoint every this many updates (and always at the end); 0 = only at the end."""
-    eval_every: int = 0
-    """Run eval/ episodes every this many updates; 0 = never during training."""
-    eval_episodes: int = 2
-    """Episodes per periodic evaluation."""
-    eval_steps: int = 370
-    """Maximum actions per evaluation episode."""
-    render_every: int = 0
-    """Log rendered frames of an evaluation episode every this many updates; 0 = never."""
-    render_frames: int = 8
-    """Frames per rendered episode."""
-    render_stride: int = 20
-    """Actions between rendered frames."""
-    histogram_every: int = 5
-    """Log the histogram of robot positions along the rod every this many updates; 0 = never."""
-    progress: bool = True
-    """Show a tqdm progress bar with frames/s and the key metric."""
-    key_metric: str = "abs_omega"
-    """rollout/ metric shown in the progress bar (e.g. "abs_omega", "success_rate")."""
-
-    def __post_init__(self) -> None:
-        _check(self.algorithm in ("ippo", "mappo"), "algorithm must be 'ippo' or 'mappo'", self.algorithm)
-        _check(self.collector in ("batched", "multisync", "distributed"),
-               "collector must be 'batched', 'multisync' or 'distributed'", self.collector)
-        _check(self.distributed_backend in ("distributed", "rpc", "ray"),
-               "distributed_backend must be 'distributed', 'rpc' or 'ray'", self.distributed_backend)
-        for name in ("num_envs", "steps_per_batch", "total_steps", "num_workers", "torch_threads"):
-            _check(getattr(self, name) >= 1, f"{name} must be >= 1", getattr(self, name))
-
-    @property
-    def collectors(self) -> int:
-        return 1 if self.collector == "batched" else self.num_workers
-
-    @property
-    def frames_per_batch(self) -> int:
-        """Env steps per update, summed over envs and workers."""
-        return self.steps_per_batch * self.num_envs * self.collectors
 
 
 class NonFiniteError(RuntimeError):
@@ -304,11 +133,6 @@ def train(
 
 # --------------------------------------------------------------------------------------------
 # Internals
-
-
-def _check(ok: bool, message: str, value) -> None:
-    if not ok:
-        raise ValueError(f"{message}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -372,14 +196,15 @@ _DATA_KEYS = (OBS_KEY, ("next", *OBS_KEY), ("next", *_REWARD_KEY))
 
 class FiniteObservationGuard(TensorDictModuleBase):
     """Raises :class:`NonFiniteError` naming the entry when an observation reaching the policy
-    holds NaN or inf (the policy's Categorical would fail with a cryptic message otherwise)."""
+    holds NaN or inf (the policy's Categorical would fail with a cryptic message otherwise).
+    ``groups``: the agent groups whose observations are checked."""
 
-    def __init__(self) -> None:
+    def __init__(self, groups: tuple[str, ...] = (K.AGENTS,)) -> None:
         super().__init__()
-        self.in_keys, self.out_keys = [OBS_KEY], []
+        self.in_keys, self.out_keys = [(g, K.OBSERVATION) for g in groups], []
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        bad = find_non_finite(tensordict, [OBS_KEY])
+        bad = find_non_finite(tensordict, self.in_keys)
         if bad is not None:
             raise NonFiniteError(f"non-finite {bad} in an observation reaching the policy")
         return tensordict
@@ -402,22 +227,33 @@ class _Run:
 
     def _build(self, probe: EnvBase) -> None:
         cfg = self.cfg
-        obs_spec = probe.observation_spec[OBS_KEY]
-        self.obs_dim = int(obs_spec.shape[-1])
-        self.n_agents = int(obs_spec.shape[-2])
-        self.use_present = PRESENT_KEY in probe.observation_spec.keys(True)
-        self.policy = make_policy(self.obs_dim, cfg.model)
+        # One policy and one critic shared by every agent group; the learner sees the groups
+        # merged into one "agents" group (_merge_groups), the collector acts on each group.
+        self.groups = K.agent_groups(probe.full_action_spec)
+        obs_specs = [probe.observation_spec[(g, K.OBSERVATION)] for g in self.groups]
+        dims = {int(spec.shape[-1]) for spec in obs_specs}
+        if len(dims) != 1:
+            raise ValueError(f"agent groups {self.groups} have observations of different sizes "
+                             f"{sorted(dims)}; one shared policy needs one size")
+        self.obs_dim = dims.pop()
+        self.n_agents = sum(int(spec.shape[-2]) for spec in obs_specs)
+        self.use_present = (self.groups[0], K.PRESENT) in probe.observation_spec.keys(True)
+        logits = make_logits_module(self.obs_dim, cfg.model)
+        self.policy = make_policy(self.obs_dim, cfg.model, logits_module=logits)
+        self.actor = group_policy(self.policy, probe)  # the same weights, acting on each group
         self.critic = make_critic(self.obs_dim, cfg.model, centralised=cfg.algorithm == "mappo",
                                   use_present=self.use_present)
         ppo = cfg.ppo
         loss_actor = self.policy
         if ppo.bonus == "uniform":
             # Same weights, a distribution whose entropy() is the authors' bonus (models.py).
-            loss_actor = make_policy(self.obs_dim, cfg.model, logits_module=self.policy.module[0],
+            loss_actor = make_policy(self.obs_dim, cfg.model, logits_module=logits,
                                      distribution_class=UniformBonusCategorical)
         loss_cls = MAPPOLoss if cfg.algorithm == "mappo" else IPPOLoss
+        # critic_coeff=0: the loss's forward (the actor phase) leaves the critic loss out; the
+        # critic phase calls loss.loss_critic, which then returns it unscaled.
         self.loss = loss_cls(loss_actor, self.critic, clip_epsilon=ppo.clip_epsilon,
-                             entropy_coeff=ppo.bonus_coeff, critic_coeff=1.0,
+                             entropy_coeff=ppo.bonus_coeff, critic_coeff=0.0,
                              loss_critic_type=ppo.loss_critic_type, normalize_advantage=False)
         self.loss.set_keys(action=ACTION_KEY, sample_log_prob=LOG_PROB_KEY, value=VALUE_KEY,
                            advantage=ADVANTAGE_KEY, value_target=VALUE_TARGET_KEY,
@@ -453,7 +289,7 @@ class _Run:
         total = max(1, math.ceil(remaining / cfg.frames_per_batch)) * cfg.frames_per_batch
         common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=total)
         local = dict(auto_register_policy_transforms=False)  # the env needs no policy transforms
-        policy = TensorDictSequential(FiniteObservationGuard(), self.policy)  # same weights
+        policy = TensorDictSequential(FiniteObservationGuard(self.groups), self.actor)  # same weights
         if cfg.collector == "batched":
             return Collector(builders[0](), policy, **common, **local)
         if cfg.collector == "multisync":
@@ -534,6 +370,7 @@ class _Run:
                 break
             if data.ndim > 2:  # distributed collectors stack the workers: [W, B, T] -> [W*B, T]
                 data = data.reshape(-1, data.shape[-1])
+            data = _merge_groups(data, self.groups)
             bad = find_non_finite(data, _DATA_KEYS)
             if bad is not None:
                 raise NonFiniteError(f"non-finite {bad} in the collected batch before {where}; "
@@ -571,7 +408,7 @@ class _Run:
     def _advantages(self, data: TensorDictBase) -> TensorDictBase:
         ppo = self.cfg.ppo
         nxt = data.get("next")
-        valid = data.get(PRESENT_KEY, None)
+        valid = data.get((K.AGENTS, K.PRESENT), None)
         valid = torch.ones(data.get(ACTION_KEY).shape, dtype=torch.bool) if valid is None else valid
         overridden = nxt.get((K.AGENTS, K.OVERRIDDEN), None)
         if overridden is not None:  # the step that produced next overrode these robots' actions
@@ -635,7 +472,7 @@ class _Run:
             for idx in _minibatches(flat.shape[0], ppo.critic_minibatch):
                 mb = flat[idx]
                 value_loss, _, _ = self.loss.loss_critic(mb)  # [mb, N, 1], unreduced
-                loss = _masked_mean(value_loss, mb.get(VALID_KEY))
+                loss = masked_mean(value_loss, mb.get(VALID_KEY))
                 _check_loss(loss, f"critic loss, epoch {epoch + 1} of {where}", self.run_dir)
                 self.opt_critic.zero_grad()
                 loss.backward()
@@ -647,9 +484,8 @@ class _Run:
     def _entropy(self, flat) -> float:
         """Shannon entropy of the current policy (base e) over valid robot-steps."""
         with torch.no_grad():
-            logits = self.policy.module[0](flat.select(OBS_KEY).clone()).get((K.AGENTS, "logits"))
-            ent = torch.distributions.Categorical(logits=logits).entropy()
-        return float(_masked_mean(ent, flat.get(VALID_KEY)))
+            ent = self.policy.get_dist(flat.select(OBS_KEY).clone()).entropy()
+        return float(masked_mean(ent, flat.get(VALID_KEY)))
 
     # -- logging ---------------------------------------------------------------------------
 
@@ -691,7 +527,8 @@ class _Run:
         if self._eval_env is None:
             self._eval_env = self.eval_env_factory(num_envs=max(1, cfg.eval_episodes),
                                                    seed=cfg.seed + 7)
-        result = evaluate(self.policy, self._eval_env, episodes=cfg.eval_episodes,
+        result = evaluate(group_policy(self.policy, self._eval_env), self._eval_env,
+                          episodes=cfg.eval_episodes,
                           max_steps=cfg.eval_steps, render_frames=cfg.render_frames if frames else 0,
                           render_stride=cfg.render_stride)
         if scalars:
@@ -709,13 +546,17 @@ def _minibatches(n: int, size: int | None):
         yield perm[start:start + size]
 
 
-def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    if mask is None:
-        return x.mean()
-    while mask.ndim < x.ndim:
-        mask = mask.unsqueeze(-1)
-    mask = mask.expand_as(x)
-    return torch.where(mask, x, torch.zeros_like(x)).sum() / mask.sum().clamp_min(1)
+def _merge_groups(data: TensorDictBase, groups: tuple[str, ...]) -> TensorDictBase:
+    """The batch with its agent groups merged into one ``"agents"`` group, robots concatenated in
+    group order (root and ``"next"``): the shared policy and critic, the advantages, the losses
+    and the metrics then run over every group's robots at once."""
+    if groups == (K.AGENTS,):
+        return data
+    dim = data.batch_dims  # the robot dimension of the group sub-TensorDicts
+    nxt = data.get("next")
+    nxt = nxt.exclude(*groups).set(K.AGENTS, torch.cat([nxt.get(g) for g in groups], dim))
+    data = data.exclude(*groups, "next").set(K.AGENTS, torch.cat([data.get(g) for g in groups], dim))
+    return data.set("next", nxt)
 
 
 def _explained_variance(data: TensorDictBase) -> float:

@@ -1,6 +1,7 @@
 """Contract of the reward transforms on hand-built TensorDicts with a stub physics model.
 
-The stub is a cheap deterministic model with the ResimModel interface, so the counterfactual
+The stub is a cheap deterministic model with the ResimModel interface (it lays the request out
+with ``CounterfactualRequest.worlds()`` and simulates it in one call), so the counterfactual
 bookkeeping (packing, guard, removal modes, success and no-op rules) is checked against a plain
 per-robot loop without the 900-substep engine. The physics-backed oracle tests are in
 test_credit_physics.py, the env-backed ones in test_credit_env.py. B envs, N robots, R rods.
@@ -27,7 +28,6 @@ from swarm_rl.credit import (
     ResimModel,
     TeamReward,
     TorqueReward,
-    coarse_params,
     counterfactual_credit,
     make_reward,
 )
@@ -44,6 +44,12 @@ class StubModel:
 
     def __repr__(self):
         return "StubModel()"
+
+    def counterfactual_performance(self, request):
+        w = request.worlds()
+        after = self.simulate(w.robots, w.rods, w.actions, present=w.present,
+                              obstacles=w.obstacles, noise_keys=w.noise_keys)
+        return w.split(self.performance(w.rods, after, target=w.target, sense=w.sense))
 
     def simulate(self, robots, rods, actions, *, present=None, obstacles=None, noise_keys=None):
         self.calls.append(dict(W=robots.shape[0], present=present.copy(), actions=actions.copy(),
@@ -427,20 +433,3 @@ def test_pure_function_matches_transform():
                                 touch=touch)
     out = CounterfactualCredit(StubModel())._step(root, nxt)
     np.testing.assert_allclose(out[K.AGENTS, K.REWARD][..., 0].numpy(), res.reward, rtol=1e-6)
-
-
-class _Params:
-    """Duck-typed stand-in for PhysicsParams in the coarse_params test."""
-
-    def __init__(self, dt_s, n_substeps):
-        self.dt_s, self.n_substeps = dt_s, n_substeps
-
-    def replace(self, **kw):
-        return _Params(kw.get("dt_s", self.dt_s), kw.get("n_substeps", self.n_substeps))
-
-
-def test_coarse_params_keeps_action_duration():
-    p = coarse_params(_Params(0.001, 900), 90)
-    assert p.n_substeps == 90 and p.dt_s * p.n_substeps == pytest.approx(0.9)
-    with pytest.raises(ValueError):
-        coarse_params(_Params(0.001, 900), 0)

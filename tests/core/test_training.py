@@ -35,7 +35,7 @@ def test_ippo_learns_the_standin_task(tmp_path):
 
 
 def test_mappo_and_paper_preset_run_and_log_every_namespace(tmp_path):
-    ppo = PPOConfig.paper().resolve("rotation", "counterfactual")
+    ppo = PPOConfig.paper().resolve({"gamma": 0.99, "lr_critic": 1e-3})
     cfg = dataclasses.replace(TINY, algorithm="mappo", ppo=ppo, eval_every=2, render_every=2,
                               eval_steps=5, render_frames=2, render_stride=1)
     result = _run(tmp_path, cfg)
@@ -65,10 +65,14 @@ def test_paper_preset_values_and_resolution():
     assert (paper.actor_epochs, paper.critic_epochs, paper.critic_minibatch) == (50, 1, 1)
     assert paper.kl_stop == pytest.approx(0.03) and paper.critic_target == "discounted_return"
     assert not paper.resolved
-    torque = paper.resolve("rotation", "torque")
+    torque = paper.resolve({"gamma": 0.999, "lr_critic": 0.1})
     assert (torque.gamma, torque.lr_critic) == (0.999, 0.1)
-    assert paper.resolve("transport", "counterfactual").lr_critic == 5e-6
-    assert dataclasses.replace(paper, gamma=0.9).resolve("rotation", "team").gamma == 0.9
+    assert dataclasses.replace(paper, gamma=0.9).resolve({"gamma": 0.999, "lr_critic": 1e-3}).gamma == 0.9
+    assert PPOConfig().resolve({}) == PPOConfig()  # nothing left at None: nothing needed
+    with pytest.raises(ValueError, match="lr_critic is None"):
+        paper.resolve({"gamma": 0.99})
+    with pytest.raises(ValueError, match="unknown PPOConfig default"):
+        paper.resolve({"gamma": 0.99, "lr_critic": 1e-3, "lr": 1.0})
     with pytest.raises(ValueError, match="resolve"):
         _run("unused", dataclasses.replace(TINY, ppo=paper))
 

@@ -1,0 +1,278 @@
+"""Run settings as plain frozen dataclasses: networks, PPO, the training loop and recipes.
+
+No torch here: recipes build their command line from these classes and parse it before the
+training stack (``swarm_rl.training``, ``swarm_rl.models``, which re-export them) is imported,
+so ``--help`` stays fast. Every field's docstring is its CLI help.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+__all__ = ["ModelConfig", "PPOConfig", "TrainConfig", "RecipeConfig"]
+
+_RESOLVABLE = ("gamma", "lr_critic")
+"""PPOConfig fields that may be left at None and are filled from the task's defaults."""
+
+
+def _check(ok: bool, message: str, value) -> None:
+    if not ok:
+        raise ValueError(f"{message}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network shapes and initialisation, shared by the actor and the critics."""
+
+    hidden: tuple[int, ...] = (32, 16, 16)
+    """Hidden layer widths of the per-robot MLPs (the paper's 32-16-16)."""
+    activation: Literal["relu", "tanh"] = "relu"
+    """Hidden activation (the paper's ReLU)."""
+    init: Literal["glorot", "torch"] = "glorot"
+    """Weight initialisation: "glorot" = Glorot-uniform weights and zero biases (Keras defaults,
+    as the authors had, MODEL.md §6.1); "torch" = PyTorch's Linear defaults."""
+    pool_embedding: int = 16
+    """MAPPO critic: width of the per-robot embedding that is mean-pooled over the swarm."""
+
+    def __post_init__(self) -> None:
+        if not self.hidden or any(int(h) <= 0 for h in self.hidden):
+            raise ValueError(f"hidden must be a non-empty tuple of positive widths, got {self.hidden!r}")
+        if self.activation not in ("relu", "tanh"):
+            raise ValueError(f"activation must be 'relu' or 'tanh', got {self.activation!r}")
+        if self.init not in ("glorot", "torch"):
+            raise ValueError(f"init must be 'glorot' or 'torch', got {self.init!r}")
+        if self.pool_embedding <= 0:
+            raise ValueError(f"pool_embedding must be positive, got {self.pool_embedding}")
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO settings. ``PPOConfig()`` is the "default" preset: TorchRL-standard PPO (clip 0.2,
+    Shannon entropy bonus, GAE(0.95) lambda-returns, a few full-batch epochs, gradient clipping)
+    with the actor's learning rate raised to 1e-3 and 10 epochs per batch: tuned on rotation
+    with counterfactual credit, where env steps (the credit's re-simulations) cost far more
+    than updates, so squeezing more out of each batch pays. ``PPOConfig.paper()`` is
+    the authors' update (MODEL.md §6.3-6.4)."""
+
+    clip_epsilon: float = 0.2
+    """Ratio clip of the surrogate (the paper: 0.03)."""
+    bonus: Literal["entropy", "uniform"] = "entropy"
+    """Exploration bonus: "entropy" = Shannon entropy (TorchRL's); "uniform" = the authors'
+    -mean_a log pi(a|s) over all 4 actions (cross-entropy to uniform), computed exactly."""
+    bonus_coeff: float = 0.01
+    """Weight of the exploration bonus."""
+    gamma: float | None = 0.99
+    """Discount per action; None = the task's default for the reward (the authors' value,
+    MODEL.md §6.4), filled in by ``resolve``."""
+    lmbda: float = 0.95
+    """GAE lambda of the advantages."""
+    critic_target: Literal["lambda_return", "discounted_return"] = "lambda_return"
+    """Critic regression target: GAE's lambda-return, or (the paper) the discounted Monte-Carlo
+    return bootstrapped with V at the end of the batch (MultiAgentGAE with lambda = 1)."""
+    bootstrap_terminal: bool = False
+    """Bootstrap with V(s_T) even at a termination (success), as the authors' code did."""
+    lr_actor: float = 1e-3
+    """Adam learning rate of the actor (the paper: 5e-4)."""
+    lr_critic: float | None = 1e-3
+    """Adam learning rate of the critic; None = the authors' value for the task and reward
+    (MODEL.md §6.4), filled in by ``resolve``."""
+    adam_eps: float = 1e-8
+    """Adam epsilon (the paper's Keras default: 1e-7)."""
+    actor_epochs: int = 10
+    """Passes over the batch for the actor (the paper: up to 50)."""
+    actor_minibatch: int | None = None
+    """Actor minibatch, in transitions (each holds all N robots); None = the full batch."""
+    kl_stop: float | None = None
+    """Stop the actor epochs once the approximate KL of the last epoch, measured before its step,
+    exceeds this (the paper: 1.5 x 0.02 = 0.03); None = never."""
+    critic_epochs: int = 10
+    """Passes over the batch for the critic (the paper: 1)."""
+    critic_minibatch: int | None = None
+    """Critic minibatch, in transitions; None = the full batch (the paper: Keras' 32 samples,
+    i.e. about one transition of 30 robots: 1)."""
+    normalize_advantage: bool = True
+    """Standardise advantages over all valid robot-steps of the batch."""
+    advantage_min_std: float = 0.0
+    """Standardise only if the advantages' std exceeds this (the paper: 0.01)."""
+    loss_critic_type: Literal["l2", "smooth_l1"] = "l2"
+    """Critic loss (the paper: mean squared error)."""
+    max_grad_norm: float | None = 1.0
+    """Gradient norm clip per optimiser step; None = no clipping (the paper)."""
+
+    def __post_init__(self) -> None:
+        _check(self.clip_epsilon > 0, "clip_epsilon must be > 0", self.clip_epsilon)
+        _check(self.bonus in ("entropy", "uniform"), "bonus must be 'entropy' or 'uniform'", self.bonus)
+        _check(self.gamma is None or 0 < self.gamma <= 1, "gamma must be in (0, 1]", self.gamma)
+        _check(0 <= self.lmbda <= 1, "lmbda must be in [0, 1]", self.lmbda)
+        _check(self.critic_target in ("lambda_return", "discounted_return"),
+               "critic_target must be 'lambda_return' or 'discounted_return'", self.critic_target)
+        _check(self.loss_critic_type in ("l2", "smooth_l1"), "loss_critic_type must be 'l2' or "
+               "'smooth_l1'", self.loss_critic_type)
+        for name in ("actor_epochs", "critic_epochs"):
+            _check(getattr(self, name) >= 1, f"{name} must be >= 1", getattr(self, name))
+        for name in ("actor_minibatch", "critic_minibatch"):
+            v = getattr(self, name)
+            _check(v is None or v >= 1, f"{name} must be None or >= 1", v)
+        _check(self.lr_actor > 0 and (self.lr_critic is None or self.lr_critic > 0),
+               "learning rates must be > 0", (self.lr_actor, self.lr_critic))
+
+    @property
+    def resolved(self) -> bool:
+        return self.gamma is not None and self.lr_critic is not None
+
+    def resolve(self, defaults: Mapping[str, float]) -> PPOConfig:
+        """Fill ``gamma`` and ``lr_critic`` left at None from ``defaults``, the task's training
+        defaults for the reward in use (e.g. ``{"gamma": 0.99, "lr_critic": 1e-3}``, the
+        authors' values of MODEL.md §6.4, which ``swarm_rl.envs.tasks`` keeps per task). Fields
+        already set are kept; an unknown name in ``defaults`` is a ValueError."""
+        unknown = sorted(set(defaults) - set(_RESOLVABLE))
+        if unknown:
+            raise ValueError(f"unknown PPOConfig default(s) {unknown}; resolvable: {list(_RESOLVABLE)}")
+        filled = {}
+        for name in _RESOLVABLE:
+            if getattr(self, name) is None:
+                if name not in defaults:
+                    raise ValueError(f"PPOConfig.{name} is None and the defaults give no value for "
+                                     f"it (got {dict(defaults)!r})")
+                filled[name] = float(defaults[name])
+        return dataclasses.replace(self, **filled)
+
+    @classmethod
+    def paper(cls) -> PPOConfig:
+        """The authors' update (MODEL.md §6.3); ``gamma`` and ``lr_critic`` depend on the task
+        and reward (§6.4) and are filled in by ``resolve(task defaults)``."""
+        return cls(clip_epsilon=0.03, bonus="uniform", bonus_coeff=0.01, gamma=None, lmbda=0.97,
+                   critic_target="discounted_return", bootstrap_terminal=True, lr_actor=5e-4,
+                   lr_critic=None, adam_eps=1e-7, actor_epochs=50, actor_minibatch=None,
+                   kl_stop=1.5 * 0.02, critic_epochs=1, critic_minibatch=1,
+                   normalize_advantage=True, advantage_min_std=0.01, loss_critic_type="l2",
+                   max_grad_norm=None)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: algorithm, networks, PPO, collection, budget, logging, checkpoints."""
+
+    algorithm: Literal["ippo", "mappo"] = "ippo"
+    """"ippo": per-robot critic on the local observation (the authors'); "mappo": centralised
+    critic pooling over the swarm (valid for any N)."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Actor and critic networks."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO update."""
+    num_envs: int = 8
+    """Worlds simulated together in one batched env (per worker)."""
+    steps_per_batch: int = 60
+    """Actions per env between updates (the authors' train_pause: 60)."""
+    total_steps: int = 37_000
+    """Budget: env steps summed over all envs (the paper's 100 episodes x 370 actions = 37000)."""
+    collector: Literal["batched", "multisync", "distributed"] = "batched"
+    """"batched": one Collector over the batched env in this process; "multisync":
+    MultiSyncCollector with num_workers processes, each with its own batched env;
+    "distributed": TorchRL's distributed collectors (see distributed_backend)."""
+    num_workers: int = 2
+    """Worker processes / remote collectors for "multisync" and "distributed"."""
+    distributed_backend: Literal["distributed", "rpc", "ray"] = "distributed"
+    """Backend of collector="distributed": torch.distributed ("distributed"), torch RPC ("rpc")
+    or Ray ("ray", needs ray installed)."""
+    distributed_launcher: Literal["mp", "submitit"] = "mp"
+    """How "distributed"/"rpc" start their workers: "mp" = local processes; "submitit" = SLURM
+    jobs (needs submitit)."""
+    distributed_port: int | None = None
+    """TCP port of the distributed rendezvous; None = TorchRL's default."""
+    seed: int = 0
+    """Seed of torch, numpy, random and the envs (worker w gets its own derived seed)."""
+    torch_threads: int = 1
+    """torch intra-op threads of the learner (the networks are tiny)."""
+    checkpoint_every: int = 10
+    """Save a checkpoint every this many updates (and always at the end); 0 = only at the end."""
+    eval_every: int = 0
+    """Run eval/ episodes every this many updates; 0 = never during training."""
+    eval_episodes: int = 2
+    """Episodes per periodic evaluation."""
+    eval_steps: int = 370
+    """Maximum actions per evaluation episode."""
+    render_every: int = 0
+    """Log rendered frames of an evaluation episode every this many updates; 0 = never."""
+    render_frames: int = 8
+    """Frames per rendered episode."""
+    render_stride: int = 20
+    """Actions between rendered frames."""
+    histogram_every: int = 5
+    """Log the histogram of robot positions along the rod every this many updates; 0 = never."""
+    progress: bool = True
+    """Show a tqdm progress bar with frames/s and the key metric."""
+    key_metric: str = "abs_omega"
+    """rollout/ metric shown in the progress bar (e.g. "abs_omega", "success_rate")."""
+
+    def __post_init__(self) -> None:
+        _check(self.algorithm in ("ippo", "mappo"), "algorithm must be 'ippo' or 'mappo'", self.algorithm)
+        _check(self.collector in ("batched", "multisync", "distributed"),
+               "collector must be 'batched', 'multisync' or 'distributed'", self.collector)
+        _check(self.distributed_backend in ("distributed", "rpc", "ray"),
+               "distributed_backend must be 'distributed', 'rpc' or 'ray'", self.distributed_backend)
+        for name in ("num_envs", "steps_per_batch", "total_steps", "num_workers", "torch_threads"):
+            _check(getattr(self, name) >= 1, f"{name} must be >= 1", getattr(self, name))
+
+    @property
+    def collectors(self) -> int:
+        return 1 if self.collector == "batched" else self.num_workers
+
+    @property
+    def frames_per_batch(self) -> int:
+        """Env steps per update, summed over envs and workers."""
+        return self.steps_per_batch * self.num_envs * self.collectors
+
+
+Reward = Literal["counterfactual", "team", "torque"]
+
+
+@dataclass(frozen=True)
+class RecipeConfig:
+    """What every training recipe sets: the reward, the swarm, the run, the final evaluation.
+
+    Task recipes subclass it, add their task's options and their own defaults (each field's
+    docstring is its ``--help``); ``swarm_rl.run.train_and_evaluate`` reads these fields.
+    """
+
+    reward: Reward = "counterfactual"
+    """Reward scheme: counterfactual credit (the paper's), the team reward, or the hand-made torque reward."""
+    n_agents: int = 30
+    """Swarm size N."""
+    physics: Literal["reference", "experiment"] = "reference"
+    """Physics preset: the authors' model, or the lab-calibrated one."""
+    episode_length: int = 370
+    """Actions per training episode."""
+    credit_scale: float = 10.0
+    """Counterfactual credit prefactor (the authors' CR_prefact)."""
+    credit_substeps: int | None = None
+    """Substeps of the counterfactual re-simulation model; None = the exact physics. 50 agree
+    closely with the exact credits at a fraction of the cost (figures: README, benchmarks/credit.py)."""
+    run_dir: Path | None = None
+    """Run directory; None = runs/<task>/<reward>-<algorithm>-n<N>-seed<seed>."""
+    resume: bool = False
+    """Continue the run in run_dir from its checkpoint (counters, optimisers, RNG)."""
+    final_eval_episodes: int = 10
+    """Evaluation after training: episodes, written to eval.json / eval.csv."""
+    final_eval_steps: int = 1000
+    """Evaluation after training: maximum actions per episode."""
+    final_eval_envs: int = 5
+    """Evaluation after training: envs simulated together."""
+    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
+    """Training loop, PPO, networks, collection, logging (flags without a prefix)."""
+
+    def __post_init__(self) -> None:
+        for name in ("n_agents", "episode_length", "final_eval_episodes", "final_eval_steps",
+                     "final_eval_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        _check(self.reward in ("counterfactual", "team", "torque"),
+               "reward must be 'counterfactual', 'team' or 'torque'", self.reward)
+        _check(self.credit_substeps is None or self.credit_substeps >= 1,
+               "credit_substeps must be None or >= 1", self.credit_substeps)
