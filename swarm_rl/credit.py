@@ -285,8 +285,10 @@ def counterfactual_credit(model: ResimModel, config: CreditConfig, *, robots, ro
                            actions=actions, present=present, obstacles=obstacles, target=target,
                            sense=sense, noise_keys=noise_keys)
         perf_v, perf_c = model.counterfactual_performance(request)  # (A, R), (C, R)
-        p_virtual[env_a] = np.asarray(perf_v, np.float64).reshape(n_a, -1)
-        p_cand = np.asarray(perf_c, np.float64).reshape(n_c, -1)[np.arange(n_c), team[cand_b, cand_i]]
+        n_rods = perf.shape[1]
+        p_virtual[env_a] = np.asarray(perf_v, np.float64).reshape(n_a, n_rods)
+        p_cand = np.asarray(perf_c, np.float64).reshape(n_c, n_rods)[np.arange(n_c),
+                                                                     team[cand_b, cand_i]]
 
     credit, fallback, p_without = _credit(perf, p_virtual, p_cand, cand, cand_b, cand_i, team,
                                           config.guard_ratio)

@@ -9,6 +9,7 @@ test_credit_physics.py, the env-backed ones in test_credit_env.py. B envs, N rob
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import pickle
 
@@ -433,3 +434,35 @@ def test_pure_function_matches_transform():
                                 touch=touch)
     out = CounterfactualCredit(StubModel())._step(root, nxt)
     np.testing.assert_allclose(out[K.AGENTS, K.REWARD][..., 0].numpy(), res.reward, rtol=1e-6)
+
+
+def test_a_step_without_candidates_asks_only_for_the_virtual_worlds():
+    rng = np.random.default_rng(3)
+    robots, rods, actions, present = _random_step(rng, B=2, N=4)
+    actions[:] = 1
+    model = StubModel()
+    root, nxt = _td(robots, rods, actions, present, model=model, touch=np.zeros((2, 4), bool))
+    out = CounterfactualCredit(model)._step(root, nxt)  # candidates = touch: none
+    assert model.calls[0]["W"] == 2 and out[N_CANDIDATES].tolist() == [0, 0]
+    assert out[COMPUTED].all() and torch.isfinite(out[K.AGENTS, K.REWARD]).all()
+
+
+def test_request_lays_worlds_out_env_by_env():
+    from swarm_rl.credit import CounterfactualRequest
+
+    robots = np.arange(2 * 3 * 3, dtype=float).reshape(2, 3, 3)
+    request = CounterfactualRequest(
+        robots=robots, rods=np.zeros((2, 1, 3)), actions=np.ones((2, 3), np.int64),
+        present=np.ones((2, 3), bool), removed_env=np.array([0, 0, 1]),
+        removed_robot=np.array([0, 2, 1]))
+    w = request.worlds()
+    assert request.n_worlds == 5 and w.env_starts.tolist() == [0, 3, 5]
+    assert w.virtual_rows.tolist() == [0, 3] and w.removal_rows.tolist() == [1, 2, 4]
+    np.testing.assert_array_equal(w.robots[:3], np.repeat(robots[:1], 3, 0))
+    np.testing.assert_array_equal(w.present, [[1, 1, 1], [0, 1, 1], [1, 1, 0], [1, 1, 1], [1, 0, 1]])
+    virtual, removals = w.split(np.arange(5.0)[:, None])
+    assert virtual[:, 0].tolist() == [0.0, 3.0] and removals[:, 0].tolist() == [1.0, 2.0, 4.0]
+    passive = dataclasses.replace(request, removal="passive").worlds()
+    assert passive.present.all() and passive.actions[1].tolist() == [0, 1, 1]
+    with pytest.raises(ValueError, match="ascending"):
+        dataclasses.replace(request, removed_env=np.array([1, 0, 0]))

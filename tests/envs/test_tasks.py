@@ -182,3 +182,54 @@ def test_config_defaults_follow_the_paper():
     assert (t.max_steps, t.cones, t.success, t.success_dist_um) == (3000, 10, "mean", 8.0)
     assert TransportConfig(n_agents=30, success="every").success_dist_um == 6.0
     assert math.isclose(RotationConfig(n_agents=1).cone_angle_rad, math.pi)
+
+
+def test_tasks_are_registered_classes_owning_their_defaults():
+    from swarm_rl.envs.tasks import TASKS, MultiRodTask, RotationTask, TransportTask, task_class
+
+    assert TASKS == {"rotation": RotationTask, "transport": TransportTask, "multi_rod": MultiRodTask}
+    assert [TASKS[t].physics_defaults["fr_rod"] for t in TASKS] == [4.0, 3.0, 4.0]  # MODEL.md §8
+    assert RotationTask.training_defaults("torque") == {"gamma": 0.999, "lr_critic": 0.1}
+    assert TransportTask.training_defaults("counterfactual") == {"gamma": 0.999, "lr_critic": 5e-6}
+    with pytest.raises(ValueError, match="no training defaults for reward 'shaped'"):
+        RotationTask.training_defaults("shaped")
+    with pytest.raises(ValueError, match="valid tasks"):
+        task_class("rotate")
+    assert TransportTask.terminates and not RotationTask.terminates and MultiRodTask.has_sense
+
+
+def test_a_new_task_class_registers_itself_and_names_must_be_unique():
+    from swarm_rl.envs.tasks import TASKS, RotationTask
+
+    class Spin(RotationTask):
+        name = "spin_test"
+
+    try:
+        assert TASKS["spin_test"] is Spin
+        with pytest.raises(ValueError, match="taken"):
+            type("Again", (RotationTask,), {"name": "spin_test"})
+    finally:
+        del TASKS["spin_test"]
+
+
+def test_agent_groups_and_scoring_without_an_instance():
+    from swarm_rl.envs.tasks import MultiRodTask, TransportTask
+
+    teams = make_task("multi_rod", MultiRodConfig(n_agents=5, n_rods=2, group_map="teams"))
+    assert teams.agent_groups() == [("team0", slice(0, 3)), ("team1", slice(3, 5))]
+    one = make_task("multi_rod", MultiRodConfig(n_agents=5, n_rods=2))
+    assert one.agent_groups() == [("agents", slice(0, 5))] and one.n_rods == 2
+    target = np.array([[0.0, 0.0, np.pi / 2]])
+    assert TransportTask.step_success(VERTICAL + [7.0, 0, 0], target=target, success="every") == [False]
+    assert TransportTask.step_success(VERTICAL + [7.0, 0, 0], target=target) == [True]
+    with pytest.raises(ValueError, match="needs sense"):
+        MultiRodTask.step_performance(VERTICAL, VERTICAL)
+    with pytest.raises(TypeError, match="needs a TransportConfig"):
+        make_task("transport", RotationConfig(n_agents=3))
+
+
+def test_make_env_applies_the_task_physics_defaults_unless_given():
+    from swarm_rl.envs import make_env
+
+    assert make_env("transport", n_agents=2).params.fr_rod == 3.0
+    assert make_env("transport", n_agents=2, fr_rod=5.0).params.fr_rod == 5.0
