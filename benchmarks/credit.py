@@ -8,7 +8,7 @@ Speed: env-steps/s and agent-steps/s of ``make_env("rotation")`` alone and wrapp
 ``CounterfactualCredit`` (candidates "touch", the authors' rule), robots on the start grid or
 packed against the rod (the expensive case), uniformly random actions; the exact model (the env's
 own physics, 900 substeps) and cheaper models (same action duration, fewer longer substeps).
-The authors' serial figures (MODEL.md §9, issue 4) are printed alongside.
+The authors' serial figures (MODEL.md §9) are printed alongside.
 
 Agreement: over a rollout of a trained policy (``--policy RUN``, a run of ``recipes/*.py``) or of a
 rod-pushing heuristic (turn towards the rod, drive, 20% random actions) from the start grid, each

@@ -3,9 +3,8 @@
 LLVM tunes for 256-bit vectors on AVX-512 CPUs (the ``prefer-256-bit`` tuning of Intel cores),
 and numba fixes its code generator's CPU features once per process (``NUMBA_CPU_FEATURES``).
 The lock-step kernel and the perception kernel run their inner loops over 32 lanes or objects;
-with 512-bit vectors they run 9-10% (lock-step, packed N = 30) and 15-25% (perception) faster,
-while the scalar physics kernel gets slower (8% at N = 100 packed), so a process-wide switch is
-the wrong tool. :func:`wide` compiles one entry point, and every numba function it calls, with
+with 512-bit vectors they run faster, while the scalar physics kernel gets slower (figures in
+``docs/engine.md``), so a process-wide switch is the wrong tool. :func:`wide` compiles one entry point, and every numba function it calls, with
 a second code generator that has ``prefer-256-bit`` turned off; everything else in the process
 keeps numba's defaults. The floating-point operations are the same (no fast-math), so results
 are bit-for-bit those of the default build (``tests/envs/test_simd.py``).
