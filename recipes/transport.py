@@ -12,14 +12,11 @@ directory (``tensorboard --logdir runs``). Wiring only: the algorithm is ``swarm
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from typing import Literal
 
-import tyro
-
 # Only the torch-free configs before parsing, so that --help stays fast.
-from swarm_rl.config import PPOConfig, RecipeConfig, TrainConfig
+from swarm_rl.config import PPOConfig, RecipeConfig, TrainConfig, recipe_cli
 
 
 @dataclass(frozen=True)
@@ -65,11 +62,6 @@ PRESETS = {
 }
 
 
-def parse(args: list[str] | None = None) -> TransportRecipeConfig:
-    """The CLI: a preset name, then overrides."""
-    return tyro.extras.overridable_config_cli(PRESETS, args=args, prog="transport.py")
-
-
 def run(cfg: TransportRecipeConfig) -> dict:
     """Train, then evaluate; returns the eval summary."""
     from swarm_rl.envs import make_env
@@ -87,16 +79,9 @@ def run(cfg: TransportRecipeConfig) -> dict:
 
 
 def main(args: list[str] | None = None) -> dict:
-    """Parse the CLI, train, evaluate; returns the eval summary."""
-    return run(parse(args))
+    """Parse the CLI (a preset name, then overrides), train, evaluate; returns the eval summary."""
+    return recipe_cli(PRESETS, "transport.py", run, args)
 
 
 if __name__ == "__main__":
-    config = parse()
-    from swarm_rl.checkpoint import CheckpointError
-    from swarm_rl.training import NonFiniteError
-
-    try:
-        run(config)
-    except (NonFiniteError, CheckpointError, FileExistsError) as e:
-        sys.exit(f"error: {e}")
+    recipe_cli(PRESETS, "transport.py", run, exit_on_error=True)

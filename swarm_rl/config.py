@@ -8,14 +8,15 @@ so ``--help`` stays fast. Every field's docstring is its CLI help.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+import sys
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
-__all__ = ["ModelConfig", "PPOConfig", "TrainConfig", "RecipeConfig"]
+__all__ = ["ModelConfig", "PPOConfig", "TrainConfig", "RecipeConfig", "recipe_cli"]
 
 _RESOLVABLE = ("gamma", "lr_critic")
 """PPOConfig fields that may be left at None and are filled from the task's defaults."""
@@ -276,3 +277,21 @@ class RecipeConfig:
                "reward must be 'counterfactual', 'team' or 'torque'", self.reward)
         _check(self.credit_substeps is None or self.credit_substeps >= 1,
                "credit_substeps must be None or >= 1", self.credit_substeps)
+
+
+def recipe_cli(presets: Mapping, prog: str, run: Callable, args: list[str] | None = None, *,
+               exit_on_error: bool = False):
+    """A recipe's command line: parse ``args`` (a preset name of ``presets``, then overrides)
+    before anything heavy is imported, then return ``run(config)``. With ``exit_on_error`` (the
+    script's ``__main__``), a non-finite loss, a bad checkpoint or an occupied run directory
+    ends the process with a one-line message instead of a traceback."""
+    config = tyro.extras.overridable_config_cli(presets, args=args, prog=prog)
+    if not exit_on_error:
+        return run(config)
+    from swarm_rl.checkpoint import CheckpointError
+    from swarm_rl.training import NonFiniteError
+
+    try:
+        return run(config)
+    except (NonFiniteError, CheckpointError, FileExistsError) as e:
+        sys.exit(f"error: {e}")
