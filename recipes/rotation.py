@@ -28,6 +28,9 @@ class RotationRecipeConfig(RecipeConfig):
     """Evaluation after training: actions per episode (the paper: 1000)."""
 
 
+REPORT = ("abs_omega", "rod_distance", "torque", "touch_fraction")
+"""The eval metrics the recipe prints."""
+
 PRESETS = {
     "quick": ("Shows learning in a few minutes on 2 cores (20 robots, TorchRL-style PPO).",
               RotationRecipeConfig(n_agents=20, final_eval_episodes=4, final_eval_steps=400,
@@ -54,10 +57,7 @@ def run(cfg: RotationRecipeConfig) -> dict:
     from swarm_rl.envs.tasks import task_class
     from swarm_rl.run import train_and_evaluate
 
-    env_options = {"n_agents": cfg.n_agents, "physics": cfg.physics, "max_steps": cfg.episode_length}
-    return train_and_evaluate("rotation", cfg, make_env, env_options,
-                              report=("abs_omega", "rod_distance", "torque", "touch_fraction"),
-                              training_defaults=task_class("rotation").training_defaults(cfg.reward),
+    return train_and_evaluate(task_class("rotation"), cfg, make_env, REPORT,
                               model_factory=SimModelFactory(cfg.credit_substeps))
 
 

@@ -36,6 +36,12 @@ class TransportRecipeConfig(RecipeConfig):
     final_eval_envs: int = 10
     """Evaluation after training: envs simulated together."""
 
+    def env_options(self) -> dict:
+        return {**super().env_options(), "success": self.success}
+
+
+REPORT = ("success", "time_to_success", "length", "rod_distance", "touch_fraction")
+"""The eval metrics the recipe prints."""
 
 _PPO = PPOConfig(gamma=0.995)  # longer episodes than rotation's
 PRESETS = {
@@ -69,12 +75,7 @@ def run(cfg: TransportRecipeConfig) -> dict:
     from swarm_rl.envs.tasks import task_class
     from swarm_rl.run import train_and_evaluate
 
-    env_options = {"n_agents": cfg.n_agents, "physics": cfg.physics, "max_steps": cfg.episode_length,
-                   "success": cfg.success}
-    return train_and_evaluate("transport", cfg, make_env, env_options,
-                              report=("success", "time_to_success", "length", "rod_distance",
-                                      "touch_fraction"),
-                              training_defaults=task_class("transport").training_defaults(cfg.reward),
+    return train_and_evaluate(task_class("transport"), cfg, make_env, REPORT,
                               model_factory=SimModelFactory(cfg.credit_substeps))
 
 

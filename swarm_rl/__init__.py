@@ -8,21 +8,8 @@ exports below are imported on first access.
 
 __version__ = "0.1.0"
 
+from swarm_rl.exports import lazy_exports
+
 __all__ = ["load_run"]
 
-_LAZY = {"load_run": "swarm_rl.run"}
-
-
-def __getattr__(name: str):
-    """Import ``load_run`` (torch, torchrl) on first access."""
-    if name in _LAZY:
-        import importlib
-
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'swarm_rl' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(list(globals()) + __all__)
+__getattr__, __dir__ = lazy_exports(globals(), {"load_run": "swarm_rl.run"})

@@ -278,6 +278,11 @@ class RecipeConfig:
         _check(self.credit_substeps is None or self.credit_substeps >= 1,
                "credit_substeps must be None or >= 1", self.credit_substeps)
 
+    def env_options(self) -> dict:
+        """The env options of the training env (``make_env(task, **options)``); task recipes
+        add their own."""
+        return {"n_agents": self.n_agents, "physics": self.physics, "max_steps": self.episode_length}
+
 
 def recipe_cli(presets: Mapping, prog: str, run: Callable, args: list[str] | None = None, *,
                exit_on_error: bool = False):

@@ -51,15 +51,14 @@ def load_run(path: str | os.PathLike, *, expect: dict[str, Any] | None = None) -
     return LoadedRun(policy, env_options)
 
 
-def train_and_evaluate(task: str, cfg, make_env, env_options: dict[str, Any],
-                       report: tuple[str, ...], *, training_defaults: Mapping[str, float],
+def train_and_evaluate(task, cfg, make_env, report: tuple[str, ...], *,
                        model_factory=None) -> dict[str, float]:
-    """A recipe's whole job: train ``task`` with ``cfg`` (a :class:`swarm_rl.config.RecipeConfig`),
-    then evaluate the final policy into ``run_dir/eval.*``.
+    """A recipe's whole job: train ``task`` with ``cfg`` (a :class:`swarm_rl.config.RecipeConfig`:
+    its fields and ``env_options()``), then evaluate the final policy into ``run_dir/eval.*``.
 
-    Injected by the recipe (the core never imports the env): ``make_env(task, **options,
-    num_envs=, seed=)``; ``training_defaults``, the task's ``gamma``/``lr_critic`` for the reward
-    (``Task.training_defaults(reward)``), filling what ``cfg.train.ppo`` leaves at None;
+    Injected by the recipe (the core never imports the env): ``task``, the task's class (anything
+    with a ``name`` and ``training_defaults(reward)``, the ``gamma``/``lr_critic`` that fill what
+    ``cfg.train.ppo`` leaves at None); ``make_env(task_name, **options, num_envs=, seed=)``;
     ``model_factory`` (``env -> model``), the credit transform's physics model (needed by the
     counterfactual reward). Prints a one-line summary of the ``report`` metrics; returns the
     summary.
@@ -72,16 +71,18 @@ def train_and_evaluate(task: str, cfg, make_env, env_options: dict[str, Any],
     from swarm_rl.models import group_policy
     from swarm_rl.training import RewardFactory, train
 
+    name, env_options = task.name, cfg.env_options()
     tag = f"{cfg.reward}-{cfg.train.algorithm}-n{cfg.n_agents}-seed{cfg.train.seed}"
-    run_dir = cfg.run_dir or Path("runs") / task / tag
+    run_dir = cfg.run_dir or Path("runs") / name / tag
     credit = {"scale": cfg.credit_scale} if cfg.reward == "counterfactual" else {}
-    train_cfg = dataclasses.replace(cfg.train, ppo=cfg.train.ppo.resolve(training_defaults))
+    ppo = cfg.train.ppo.resolve(task.training_defaults(cfg.reward))
+    train_cfg = dataclasses.replace(cfg.train, ppo=ppo)
     factory = RewardFactory(cfg.reward, credit,
                             model_factory if cfg.reward == "counterfactual" else None)
-    result = train(train_cfg, functools.partial(make_env, task, **env_options),
-                   run_dir=run_dir, task=task, env_options=env_options,
+    result = train(train_cfg, functools.partial(make_env, name, **env_options),
+                   run_dir=run_dir, task=name, env_options=env_options,
                    transform_factory=factory, resume=cfg.resume, recipe_config=cfg)
-    eval_env = make_env(task, **{**env_options, "max_steps": cfg.final_eval_steps},
+    eval_env = make_env(name, **{**env_options, "max_steps": cfg.final_eval_steps},
                         num_envs=min(cfg.final_eval_envs, cfg.final_eval_episodes),
                         seed=cfg.train.seed + 1)
     policy = group_policy(load_run(run_dir).policy, eval_env)
