@@ -4,7 +4,8 @@ The training loop and the evaluator call :func:`transition_metrics` on collected
 (root = pre-step, ``"next"`` = post-step, batch [*]) and :class:`EpisodeTracker` on batches
 [B, T]; :class:`RunLogger` writes them to TensorBoard through TorchRL's ``TensorboardLogger``
 under ``rollout/``, ``train/`` and ``eval/``. Only ``swarm_rl.keys`` entries are read, and each
-metric is skipped when the env does not write what it needs.
+metric is skipped when the env does not write what it needs. Per-robot entries are read from
+every agent group (:func:`agent_entries`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,25 @@ _NEXT = "next"
 
 def _get(td: TensorDictBase, key):
     return td.get(key, None)
+
+
+def agent_entries(td: TensorDictBase) -> TensorDictBase | None:
+    """The per-robot entries of ``td`` as one TensorDict of batch [*, N]: the ``"agents"`` group,
+    or the agent groups (the sub-TensorDicts with one more batch dim than ``td``, e.g. the
+    multi-rod task's ``"team0"``, ``"team1"``, ...) concatenated over robots in their order;
+    None when there are none."""
+    agents = td.get(K.AGENTS, None)
+    if agents is not None:
+        return agents
+    groups = [v for v in td.values() if isinstance(v, TensorDictBase) and v.batch_dims == td.batch_dims + 1]
+    if not groups:
+        return None
+    keys = set.intersection(*(set(g.keys(True, True)) for g in groups))
+    return torch.cat([g.select(*keys) for g in groups], dim=td.batch_dims)
+
+
+def _agent(agents: TensorDictBase | None, key):
+    return None if agents is None else agents.get(key, None)
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim: int | None = None) -> torch.Tensor:
@@ -56,11 +76,12 @@ def transition_metrics(td: TensorDictBase) -> dict[str, torch.Tensor]:
     out: dict[str, torch.Tensor] = {}
     nxt = td.get(_NEXT)
     rods0, rods1 = _get(td, K.RODS), _get(nxt, K.RODS)
-    present = _get(nxt, (K.AGENTS, K.PRESENT))
+    agents = agent_entries(nxt)
+    present = _agent(agents, K.PRESENT)
     if rods0 is not None and rods1 is not None:
         out["abs_omega"] = wrap_axis_angle(rods1[..., 2] - rods0[..., 2]).abs().double().mean(-1)
     robots = _get(nxt, K.ROBOTS)
-    dist = _get(nxt, (K.AGENTS, K.ROD_DISTANCE))
+    dist = _agent(agents, K.ROD_DISTANCE)
     if dist is not None:
         out["rod_distance"] = masked_mean(dist.double(), present, -1)
     elif robots is not None and rods1 is not None:
@@ -76,11 +97,11 @@ def transition_metrics(td: TensorDictBase) -> dict[str, torch.Tensor]:
     perf = _get(nxt, K.PERFORMANCE)
     if perf is not None:
         out["performance"] = perf.double().mean(-1)
-    touch = _get(nxt, (K.AGENTS, K.TOUCH))
+    touch = _agent(agents, K.TOUCH)
     if touch is not None:
         out["touch_fraction"] = masked_mean(touch.double(), present, -1)
     for name, key in (("reward", K.REWARD), ("team_reward", K.TEAM_REWARD)):
-        value = _get(nxt, (K.AGENTS, key))
+        value = _agent(agents, key)
         if value is not None:
             out[name] = masked_mean(value.squeeze(-1).double(), present, -1)
     return out
@@ -95,9 +116,10 @@ def positions_along_rod(td: TensorDictBase) -> torch.Tensor | None:
         return None
     axis = torch.stack([rods[..., 0, 2].cos(), rods[..., 0, 2].sin()], -1)  # [*, 2]
     s = ((robots[..., :2] - rods[..., None, 0, :2]) * axis[..., None, :]).sum(-1)  # [*, N]
-    mask = _get(nxt, (K.AGENTS, K.TOUCH))
+    agents = agent_entries(nxt)
+    mask = _agent(agents, K.TOUCH)
     if mask is None:
-        mask = _get(nxt, (K.AGENTS, K.PRESENT))
+        mask = _agent(agents, K.PRESENT)
     return (s if mask is None else s[mask]).reshape(-1).float()
 
 
@@ -124,8 +146,9 @@ class EpisodeTracker:
 
     def update(self, batch: TensorDictBase) -> dict[str, list[float]]:
         nxt = batch.get(_NEXT)
-        reward = nxt.get((K.AGENTS, K.REWARD)).squeeze(-1).double()  # [B, T, N]
-        present = _get(nxt, (K.AGENTS, K.PRESENT))
+        agents = agent_entries(nxt)
+        reward = agents.get(K.REWARD).squeeze(-1).double()  # [B, T, N]
+        present = _agent(agents, K.PRESENT)
         reward = masked_mean(reward, present, -1)  # [B, T]
         done = nxt.get("done").reshape(reward.shape)
         success = _get(nxt, K.SUCCESS)

@@ -75,3 +75,20 @@ def test_the_update_trains_on_every_group(tmp_path, monkeypatch):
     train(cfg, functools.partial(make_env, "multi_rod", **OPTIONS), run_dir=tmp_path,
           task="multi_rod", env_options=OPTIONS, transform_factory=RewardFactory("team"))
     assert seen and seen[0][1] == 5  # [B*T, N = 3 + 2, obs]
+
+
+def test_metrics_and_evaluation_read_every_team():
+    from swarm_rl.evaluation import evaluate
+    from swarm_rl.monitoring import agent_entries, transition_metrics
+
+    env = make_env("multi_rod", **OPTIONS, num_envs=2, seed=0)
+    policy = group_policy(make_policy(env.obs_dim), env)
+    data = env.rollout(2, policy)
+    agents = agent_entries(data["next"])
+    assert agents.batch_size == (2, 2, 5)  # [B, T, N = 3 + 2]
+    torch.testing.assert_close(agents["reward"], torch.cat([data["next", "team0", "reward"],
+                                                            data["next", "team1", "reward"]], 2))
+    metrics = transition_metrics(data)
+    assert {"reward", "touch_fraction", "rod_distance", "abs_omega"} <= set(metrics)
+    summary = evaluate(policy, env, episodes=2, max_steps=3).summary()
+    assert {"reward", "return", "touch_fraction", "rod_distance"} <= set(summary)
