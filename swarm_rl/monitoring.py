@@ -4,7 +4,8 @@ The training loop and the evaluator call :func:`transition_metrics` on collected
 (root = pre-step, ``"next"`` = post-step, batch [*]) and :class:`EpisodeTracker` on batches
 [B, T]; :class:`RunLogger` writes them to TensorBoard through TorchRL's ``TensorboardLogger``
 under ``rollout/``, ``train/`` and ``eval/``. Only ``swarm_rl.keys`` entries are read, and each
-metric is skipped when the env does not write what it needs.
+metric is skipped when the env does not write what it needs. Per-robot entries are read from
+every agent group (:func:`agent_entries`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import torch
 from tensordict import TensorDictBase
 
 from swarm_rl import keys as K
+from swarm_rl.angles import wrap_axis_angle  # a rod turns far less than pi/2 per action
 
 _NEXT = "next"
 
@@ -26,16 +28,36 @@ def _get(td: TensorDictBase, key):
     return td.get(key, None)
 
 
-def _wrap_half_pi(angle: torch.Tensor) -> torch.Tensor:
-    """Wrap to [-pi/2, pi/2): a rod is symmetric under phi -> phi + pi, and one action turns it
-    far less than pi/2, so this undoes any wrap the env applies to phi."""
-    return torch.remainder(angle + math.pi / 2, math.pi) - math.pi / 2
+def agent_entries(td: TensorDictBase) -> TensorDictBase | None:
+    """The per-robot entries of ``td`` as one TensorDict of batch [*, N]: the ``"agents"`` group,
+    or the agent groups (the sub-TensorDicts with one more batch dim than ``td``, e.g. the
+    multi-rod task's ``"team0"``, ``"team1"``, ...) concatenated over robots in their order;
+    None when there are none."""
+    agents = td.get(K.AGENTS, None)
+    if agents is not None:
+        return agents
+    groups = [v for v in td.values() if isinstance(v, TensorDictBase) and v.batch_dims == td.batch_dims + 1]
+    if not groups:
+        return None
+    keys = set.intersection(*(set(g.keys(True, True)) for g in groups))
+    return torch.cat([g.select(*keys) for g in groups], dim=td.batch_dims)
 
 
-def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim=-1) -> torch.Tensor:
+def _agent(agents: TensorDictBase | None, key):
+    return None if agents is None else agents.get(key, None)
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None, dim: int | None = None) -> torch.Tensor:
+    """Mean of ``x`` over the entries where ``mask`` (bool, x's leading dims) is True, along
+    ``dim`` (None: over everything); 0 where no entry is. The mask gains trailing dims to
+    broadcast (e.g. [B, N] for a [B, N, 1] loss)."""
     if mask is None:
-        return x.mean(dim)
-    m = mask.to(x.dtype)
+        return x.mean() if dim is None else x.mean(dim)
+    while mask.ndim < x.ndim:
+        mask = mask.unsqueeze(-1)
+    m = mask.to(x.dtype).expand_as(x)
+    if dim is None:
+        return (x * m).sum() / m.sum().clamp_min(1.0)
     return (x * m).sum(dim) / m.sum(dim).clamp_min(1.0)
 
 
@@ -54,16 +76,17 @@ def transition_metrics(td: TensorDictBase) -> dict[str, torch.Tensor]:
     out: dict[str, torch.Tensor] = {}
     nxt = td.get(_NEXT)
     rods0, rods1 = _get(td, K.RODS), _get(nxt, K.RODS)
-    present = _get(nxt, (K.AGENTS, K.PRESENT))
+    agents = agent_entries(nxt)
+    present = _agent(agents, K.PRESENT)
     if rods0 is not None and rods1 is not None:
-        out["abs_omega"] = _wrap_half_pi(rods1[..., 2] - rods0[..., 2]).abs().double().mean(-1)
+        out["abs_omega"] = wrap_axis_angle(rods1[..., 2] - rods0[..., 2]).abs().double().mean(-1)
     robots = _get(nxt, K.ROBOTS)
-    dist = _get(nxt, (K.AGENTS, K.ROD_DISTANCE))
+    dist = _agent(agents, K.ROD_DISTANCE)
     if dist is not None:
-        out["rod_distance"] = _masked_mean(dist.double(), present)
+        out["rod_distance"] = masked_mean(dist.double(), present, -1)
     elif robots is not None and rods1 is not None:
         d = (robots[..., None, :2] - rods1[..., None, :, :2]).norm(dim=-1).amin(-1)  # [*, N]
-        out["rod_centre_distance"] = _masked_mean(d.double(), present)
+        out["rod_centre_distance"] = masked_mean(d.double(), present, -1)
     if robots is not None and rods1 is not None:
         r = robots[..., :2] - rods1[..., :1, :2]  # [*, N, 2] relative to rod 0's centre
         u = torch.stack([robots[..., 2].cos(), robots[..., 2].sin()], -1)
@@ -74,13 +97,13 @@ def transition_metrics(td: TensorDictBase) -> dict[str, torch.Tensor]:
     perf = _get(nxt, K.PERFORMANCE)
     if perf is not None:
         out["performance"] = perf.double().mean(-1)
-    touch = _get(nxt, (K.AGENTS, K.TOUCH))
+    touch = _agent(agents, K.TOUCH)
     if touch is not None:
-        out["touch_fraction"] = _masked_mean(touch.double(), present)
+        out["touch_fraction"] = masked_mean(touch.double(), present, -1)
     for name, key in (("reward", K.REWARD), ("team_reward", K.TEAM_REWARD)):
-        value = _get(nxt, (K.AGENTS, key))
+        value = _agent(agents, key)
         if value is not None:
-            out[name] = _masked_mean(value.squeeze(-1).double(), present)
+            out[name] = masked_mean(value.squeeze(-1).double(), present, -1)
     return out
 
 
@@ -93,9 +116,10 @@ def positions_along_rod(td: TensorDictBase) -> torch.Tensor | None:
         return None
     axis = torch.stack([rods[..., 0, 2].cos(), rods[..., 0, 2].sin()], -1)  # [*, 2]
     s = ((robots[..., :2] - rods[..., None, 0, :2]) * axis[..., None, :]).sum(-1)  # [*, N]
-    mask = _get(nxt, (K.AGENTS, K.TOUCH))
+    agents = agent_entries(nxt)
+    mask = _agent(agents, K.TOUCH)
     if mask is None:
-        mask = _get(nxt, (K.AGENTS, K.PRESENT))
+        mask = _agent(agents, K.PRESENT)
     return (s if mask is None else s[mask]).reshape(-1).float()
 
 
@@ -122,9 +146,10 @@ class EpisodeTracker:
 
     def update(self, batch: TensorDictBase) -> dict[str, list[float]]:
         nxt = batch.get(_NEXT)
-        reward = nxt.get((K.AGENTS, K.REWARD)).squeeze(-1).double()  # [B, T, N]
-        present = _get(nxt, (K.AGENTS, K.PRESENT))
-        reward = _masked_mean(reward, present)  # [B, T]
+        agents = agent_entries(nxt)
+        reward = agents.get(K.REWARD).squeeze(-1).double()  # [B, T, N]
+        present = _agent(agents, K.PRESENT)
+        reward = masked_mean(reward, present, -1)  # [B, T]
         done = nxt.get("done").reshape(reward.shape)
         success = _get(nxt, K.SUCCESS)
         B, T = reward.shape

@@ -8,6 +8,7 @@ rig env or ``recipes/evaluate.py``.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 from tensordict.nn import TensorDictModule
@@ -50,34 +51,42 @@ def load_run(path: str | os.PathLike, *, expect: dict[str, Any] | None = None) -
     return LoadedRun(policy, env_options)
 
 
-def train_and_evaluate(task: str, cfg, make_env, env_options: dict[str, Any],
-                       report: tuple[str, ...]) -> dict[str, float]:
-    """A recipe's whole job: train ``task`` with ``cfg`` (a recipe config: ``reward``,
-    ``n_agents``, ``credit_scale``, ``credit_substeps``, ``run_dir``, ``resume``,
-    ``final_eval_*`` and ``train``), then evaluate the final policy into ``run_dir/eval.*``.
+def train_and_evaluate(task, cfg, make_env, report: tuple[str, ...], *,
+                       model_factory=None) -> dict[str, float]:
+    """A recipe's whole job: train ``task`` with ``cfg`` (a :class:`swarm_rl.config.RecipeConfig`:
+    its fields and ``env_options()``), then evaluate the final policy into ``run_dir/eval.*``.
 
-    ``make_env(task, **options, num_envs=, seed=)`` is injected by the recipe (the core never
-    imports the env). Prints a one-line summary of the ``report`` metrics; returns the summary.
+    Injected by the recipe (the core never imports the env): ``task``, the task's class (anything
+    with a ``name`` and ``training_defaults(reward)``, the ``gamma``/``lr_critic`` that fill what
+    ``cfg.train.ppo`` leaves at None); ``make_env(task_name, **options, num_envs=, seed=)``;
+    ``model_factory`` (``env -> model``), the credit transform's physics model (needed by the
+    counterfactual reward). Prints a one-line summary of the ``report`` metrics; returns the
+    summary.
     """
     import dataclasses
     import functools
     from pathlib import Path
 
     from swarm_rl.evaluation import evaluate_to_files, format_summary
+    from swarm_rl.models import group_policy
     from swarm_rl.training import RewardFactory, train
 
+    name, env_options = task.name, cfg.env_options()
     tag = f"{cfg.reward}-{cfg.train.algorithm}-n{cfg.n_agents}-seed{cfg.train.seed}"
-    run_dir = cfg.run_dir or Path("runs") / task / tag
+    run_dir = cfg.run_dir or Path("runs") / name / tag
     credit = {"scale": cfg.credit_scale} if cfg.reward == "counterfactual" else {}
-    train_cfg = dataclasses.replace(cfg.train, ppo=cfg.train.ppo.resolve(task, cfg.reward))
-    result = train(train_cfg, functools.partial(make_env, task, **env_options),
-                   run_dir=run_dir, task=task, env_options=env_options,
-                   transform_factory=RewardFactory(cfg.reward, credit, cfg.credit_substeps),
-                   resume=cfg.resume, recipe_config=cfg)
-    eval_env = make_env(task, **{**env_options, "max_steps": cfg.final_eval_steps},
+    ppo = cfg.train.ppo.resolve(task.training_defaults(cfg.reward))
+    train_cfg = dataclasses.replace(cfg.train, ppo=ppo)
+    factory = RewardFactory(cfg.reward, credit,
+                            model_factory if cfg.reward == "counterfactual" else None)
+    result = train(train_cfg, functools.partial(make_env, name, **env_options),
+                   run_dir=run_dir, task=name, env_options=env_options,
+                   transform_factory=factory, resume=cfg.resume, recipe_config=cfg)
+    eval_env = make_env(name, **{**env_options, "max_steps": cfg.final_eval_steps},
                         num_envs=min(cfg.final_eval_envs, cfg.final_eval_episodes),
                         seed=cfg.train.seed + 1)
-    summary = evaluate_to_files(load_run(run_dir).policy, eval_env, run_dir / "eval",
+    policy = group_policy(load_run(run_dir).policy, eval_env)
+    summary = evaluate_to_files(policy, eval_env, run_dir / "eval",
                                 episodes=cfg.final_eval_episodes, max_steps=cfg.final_eval_steps,
                                 info={"checkpoint": str(result.checkpoint), "counters": result.counters})
     print(f"{run_dir}: {result.counters['frames']} frames, {result.counters['episodes']} episodes; "

@@ -1,6 +1,7 @@
 """Contract of the reward transforms on hand-built TensorDicts with a stub physics model.
 
-The stub is a cheap deterministic model with the ResimModel interface, so the counterfactual
+The stub is a cheap deterministic model with the ResimModel interface (it lays the request out
+with ``CounterfactualRequest.worlds()`` and simulates it in one call), so the counterfactual
 bookkeeping (packing, guard, removal modes, success and no-op rules) is checked against a plain
 per-robot loop without the 900-substep engine. The physics-backed oracle tests are in
 test_credit_physics.py, the env-backed ones in test_credit_env.py. B envs, N robots, R rods.
@@ -8,6 +9,7 @@ test_credit_physics.py, the env-backed ones in test_credit_env.py. B envs, N rob
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import pickle
 
@@ -27,7 +29,6 @@ from swarm_rl.credit import (
     ResimModel,
     TeamReward,
     TorqueReward,
-    coarse_params,
     counterfactual_credit,
     make_reward,
 )
@@ -44,6 +45,12 @@ class StubModel:
 
     def __repr__(self):
         return "StubModel()"
+
+    def counterfactual_performance(self, request):
+        w = request.worlds()
+        after = self.simulate(w.robots, w.rods, w.actions, present=w.present,
+                              obstacles=w.obstacles, noise_keys=w.noise_keys)
+        return w.split(self.performance(w.rods, after, target=w.target, sense=w.sense))
 
     def simulate(self, robots, rods, actions, *, present=None, obstacles=None, noise_keys=None):
         self.calls.append(dict(W=robots.shape[0], present=present.copy(), actions=actions.copy(),
@@ -429,18 +436,33 @@ def test_pure_function_matches_transform():
     np.testing.assert_allclose(out[K.AGENTS, K.REWARD][..., 0].numpy(), res.reward, rtol=1e-6)
 
 
-class _Params:
-    """Duck-typed stand-in for PhysicsParams in the coarse_params test."""
+def test_a_step_without_candidates_asks_only_for_the_virtual_worlds():
+    rng = np.random.default_rng(3)
+    robots, rods, actions, present = _random_step(rng, B=2, N=4)
+    actions[:] = 1
+    model = StubModel()
+    root, nxt = _td(robots, rods, actions, present, model=model, touch=np.zeros((2, 4), bool))
+    out = CounterfactualCredit(model)._step(root, nxt)  # candidates = touch: none
+    assert model.calls[0]["W"] == 2 and out[N_CANDIDATES].tolist() == [0, 0]
+    assert out[COMPUTED].all() and torch.isfinite(out[K.AGENTS, K.REWARD]).all()
 
-    def __init__(self, dt_s, n_substeps):
-        self.dt_s, self.n_substeps = dt_s, n_substeps
 
-    def replace(self, **kw):
-        return _Params(kw.get("dt_s", self.dt_s), kw.get("n_substeps", self.n_substeps))
+def test_request_lays_worlds_out_env_by_env():
+    from swarm_rl.credit import CounterfactualRequest
 
-
-def test_coarse_params_keeps_action_duration():
-    p = coarse_params(_Params(0.001, 900), 90)
-    assert p.n_substeps == 90 and p.dt_s * p.n_substeps == pytest.approx(0.9)
-    with pytest.raises(ValueError):
-        coarse_params(_Params(0.001, 900), 0)
+    robots = np.arange(2 * 3 * 3, dtype=float).reshape(2, 3, 3)
+    request = CounterfactualRequest(
+        robots=robots, rods=np.zeros((2, 1, 3)), actions=np.ones((2, 3), np.int64),
+        present=np.ones((2, 3), bool), removed_env=np.array([0, 0, 1]),
+        removed_robot=np.array([0, 2, 1]))
+    w = request.worlds()
+    assert request.n_worlds == 5 and w.env_starts.tolist() == [0, 3, 5]
+    assert w.virtual_rows.tolist() == [0, 3] and w.removal_rows.tolist() == [1, 2, 4]
+    np.testing.assert_array_equal(w.robots[:3], np.repeat(robots[:1], 3, 0))
+    np.testing.assert_array_equal(w.present, [[1, 1, 1], [0, 1, 1], [1, 1, 0], [1, 1, 1], [1, 0, 1]])
+    virtual, removals = w.split(np.arange(5.0)[:, None])
+    assert virtual[:, 0].tolist() == [0.0, 3.0] and removals[:, 0].tolist() == [1.0, 2.0, 4.0]
+    passive = dataclasses.replace(request, removal="passive").worlds()
+    assert passive.present.all() and passive.actions[1].tolist() == [0, 1, 1]
+    with pytest.raises(ValueError, match="ascending"):
+        dataclasses.replace(request, removed_env=np.array([1, 0, 0]))
