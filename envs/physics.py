@@ -227,6 +227,7 @@ class _Packed(NamedTuple):
 
 @functools.lru_cache(maxsize=64)
 def _packed_params(p: PhysicsParams) -> _Packed:
+    """The kernels' inputs of ``p``, built once per params (one hash lookup per call)."""
     v = np.array([0.0, p.v_forward_um_s, p.v_turn_um_s, p.v_turn_um_s])
     w = np.array([0.0, 0.0, p.omega_turn_rad_s, -p.omega_turn_rad_s])
     c = np.array([forces.STATIONARY, forces.FORWARD, forces.TURNING, forces.TURNING],

@@ -150,3 +150,31 @@ def test_bad_drive_input_raises_clear_error(kw, exc, match):
     with pytest.raises(exc, match=match):
         drive(args.pop("robots"), args.pop("rods"), args.pop("speed_um_s"),
               args.pop("turn_rate_rad_s"), args.pop("params"), **args)
+
+
+def test_frames_with_the_stop_rule_outside_reproduce_the_action_step():
+    """The emulator's loop: drive one tracking frame (check_every substeps) at a time and apply
+    the stop rule between frames; noiseless, this is the experiment preset's action step."""
+    p = PhysicsParams.experiment()
+    robots = np.concatenate([touching(6, seed=6), [[40.0, 0.0, 0.3], [60.0, 10.0, 2.0],
+                                                   [80.0, -5.0, -1.0], [100.0, 0.0, 0.0]]])[None]
+    actions = np.array([[1, 1, 2, 3, 0, 1, 1, 2, 3, 0]])
+    want, want_rod = step(robots, VERTICAL[None], actions, p)
+    speed, turn = action_drive(p, actions)
+    state, rod = robots, VERTICAL[None]
+    start = robots[0]
+    done = 0
+    while done < p.n_substeps:
+        k = min(p.stop_check_every, p.n_substeps - done)
+        state, rod = drive(state, rod, speed, turn, p, n_substeps=k)
+        done += k
+        if k == p.stop_check_every:  # the kernel checks every check_every substeps
+            moved = np.hypot(*(state[0, :, :2] - start[:, :2]).T) >= p.stop_distance_um
+            turned = np.abs(state[0, :, 2] - start[:, 2]) >= p.stop_angle_rad
+            stop = np.where(actions[0] == 1, moved, (actions[0] >= 2) & turned)
+            speed[0, stop] = 0.0
+            turn[0, stop] = 0.0
+    assert (speed == 0).sum() > 2  # the rule stopped robots during the action
+    # each call starts from cos/sin of the heading instead of the kernel's turned cached vector
+    np.testing.assert_allclose(state, want, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rod, want_rod, rtol=0, atol=1e-9)
