@@ -365,11 +365,8 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
     """
     if not isinstance(params, PhysicsParams):
         raise TypeError(f"params must be a PhysicsParams, got {type(params).__name__}")
-    robots = _as_state("robots", robots, 3, 3)
-    rods = _as_state("rods", rods, 3, 3)
+    robots, rods = _check_states(robots, rods)
     w, n = robots.shape[:2]
-    if rods.shape[0] != w:
-        raise ValueError(f"rods has {rods.shape[0]} worlds but robots has {w}")
     acts = np.asarray(actions)
     if not (np.issubdtype(acts.dtype, np.integer) or acts.dtype == np.bool_):
         raise TypeError(f"actions must be integers in 0..3, got dtype {acts.dtype}")
@@ -379,38 +376,9 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
     if acts.size and (acts.min() < 0 or acts.max() >= N_ACTIONS):
         bad = np.argwhere((acts < 0) | (acts >= N_ACTIONS))[0]
         raise ValueError(f"action ids must be in 0..3, got {int(acts[tuple(bad)])} at {tuple(int(b) for b in bad)}")
-    if present is None:
-        pres = np.ones((w, n), dtype=np.bool_)
-    else:
-        pres = np.asarray(present)
-        if pres.dtype != np.bool_:
-            raise TypeError(f"present must be a bool array, got dtype {pres.dtype}")
-        if pres.shape != (w, n):
-            raise ValueError(f"present must have shape (W, N) = {(w, n)}, got {pres.shape}")
-        pres = np.ascontiguousarray(pres)
-    if obstacles is None:
-        obst = np.zeros((w, 0, 2))
-    else:
-        obst = np.asarray(obstacles, dtype=np.float64)
-        if obst.ndim == 2 and obst.shape[-1] == 2:
-            obst = np.broadcast_to(obst, (w,) + obst.shape)
-        elif not (obst.ndim == 3 and obst.shape[-1] == 2 and obst.shape[0] == w):
-            raise ValueError(f"obstacles must have shape (K, 2) or (W, K, 2) with W = {w}, got {obst.shape}")
-        obst = np.ascontiguousarray(obst)
-        if not np.isfinite(obst).all():
-            raise ValueError("obstacles contain NaN or inf")
-    if noise_keys is not None:
-        keys = np.asarray(noise_keys)
-        if keys.shape != (w,) or not np.issubdtype(keys.dtype, np.integer):
-            raise ValueError(f"noise_keys must be (W,) = ({w},) integers, got {keys.shape} {keys.dtype}")
-        keys = np.ascontiguousarray(keys.astype(np.uint64, copy=False))
-        noisy = True
-    elif rng is not None:
-        keys = draw_keys(rng, w)
-        noisy = True
-    else:
-        keys = np.zeros(w, dtype=np.uint64)
-        noisy = False
+    pres = _check_present(present, w, n)
+    obst = _check_obstacles(obstacles, w)
+    keys, noisy = _noise_keys(rng, noise_keys, w)
     capped = np.zeros(w, dtype=np.int64)
     starts = _lockstep_groups(robots, rods, obst) if lockstep and w > 1 else None
     packed = _packed_params(params)
@@ -437,6 +405,15 @@ def _simulate(robots, rods, speed, turn, cls, pres, obst, keys, noisy, prm, n_su
         with numba.parallel_chunksize(1):  # worlds differ in cost (contacts): one by one
             kernels.simulate(robots, rods, speed, turn, cls, pres, obst, keys, noisy, prm, n_sub,
                              capped)
+
+
+def _check_states(robots, rods) -> tuple[np.ndarray, np.ndarray]:
+    """Fresh float64 copies of the (W, N, 3) robots and (W, R, 3) rods, checked."""
+    robots = _as_state("robots", robots, 3, 3)
+    rods = _as_state("rods", rods, 3, 3)
+    if rods.shape[0] != robots.shape[0]:
+        raise ValueError(f"rods has {rods.shape[0]} worlds but robots has {robots.shape[0]}")
+    return robots, rods
 
 
 def _check_present(present, w: int, n: int) -> np.ndarray:
@@ -536,11 +513,8 @@ def drive(robots, rods, speed_um_s, turn_rate_rad_s, params: PhysicsParams, *, n
         raise TypeError(f"params must be a PhysicsParams, got {type(params).__name__}")
     if not isinstance(n_substeps, (int, np.integer)) or isinstance(n_substeps, bool) or n_substeps < 1:
         raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
-    robots = _as_state("robots", robots, 3, 3)
-    rods = _as_state("rods", rods, 3, 3)
+    robots, rods = _check_states(robots, rods)
     w, n = robots.shape[:2]
-    if rods.shape[0] != w:
-        raise ValueError(f"rods has {rods.shape[0]} worlds but robots has {w}")
     speed = _check_drive("speed_um_s", speed_um_s, w, n)
     turn = _check_drive("turn_rate_rad_s", turn_rate_rad_s, w, n)
     if noise_class is None:
