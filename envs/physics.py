@@ -234,6 +234,7 @@ class _Packed(NamedTuple):
 
 @functools.lru_cache(maxsize=64)
 def _packed_params(p: PhysicsParams) -> _Packed:
+    """The kernels' inputs of ``p``, built once per params (one hash lookup per call)."""
     v = np.array([0.0, p.v_forward_um_s, p.v_turn_um_s, p.v_turn_um_s])
     w = np.array([0.0, 0.0, p.omega_turn_rad_s, -p.omega_turn_rad_s])
     c = np.array([forces.STATIONARY, forces.FORWARD, forces.TURNING, forces.TURNING],
@@ -396,11 +397,8 @@ def step(robots, rods, actions, params: PhysicsParams, rng: np.random.Generator 
     """
     if not isinstance(params, PhysicsParams):
         raise TypeError(f"params must be a PhysicsParams, got {type(params).__name__}")
-    robots = _as_state("robots", robots, 3, 3)
-    rods = _as_state("rods", rods, 3, 3)
+    robots, rods = _check_states(robots, rods)
     w, n = robots.shape[:2]
-    if rods.shape[0] != w:
-        raise ValueError(f"rods has {rods.shape[0]} worlds but robots has {w}")
     acts = np.asarray(actions)
     if not (np.issubdtype(acts.dtype, np.integer) or acts.dtype == np.bool_):
         raise TypeError(f"actions must be integers in 0..3, got dtype {acts.dtype}")
@@ -442,6 +440,15 @@ def _simulate(robots, rods, speed, turn, cls, pres, obst, keys, noisy, prm, n_su
         with numba.parallel_chunksize(1):  # worlds differ in cost (contacts): one by one
             kernels.simulate(robots, rods, speed, turn, cls, pres, obst, keys, noisy, prm, n_sub,
                              capped)
+
+
+def _check_states(robots, rods) -> tuple[np.ndarray, np.ndarray]:
+    """Fresh float64 copies of the (W, N, 3) robots and (W, R, 3) rods, checked."""
+    robots = _as_state("robots", robots, 3, 3)
+    rods = _as_state("rods", rods, 3, 3)
+    if rods.shape[0] != robots.shape[0]:
+        raise ValueError(f"rods has {rods.shape[0]} worlds but robots has {robots.shape[0]}")
+    return robots, rods
 
 
 def _check_present(present, w: int, n: int) -> np.ndarray:
@@ -541,11 +548,8 @@ def drive(robots, rods, speed_um_s, turn_rate_rad_s, params: PhysicsParams, *, n
         raise TypeError(f"params must be a PhysicsParams, got {type(params).__name__}")
     if not isinstance(n_substeps, (int, np.integer)) or isinstance(n_substeps, bool) or n_substeps < 1:
         raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
-    robots = _as_state("robots", robots, 3, 3)
-    rods = _as_state("rods", rods, 3, 3)
+    robots, rods = _check_states(robots, rods)
     w, n = robots.shape[:2]
-    if rods.shape[0] != w:
-        raise ValueError(f"rods has {rods.shape[0]} worlds but robots has {w}")
     speed = _check_drive("speed_um_s", speed_um_s, w, n)
     turn = _check_drive("turn_rate_rad_s", turn_rate_rad_s, w, n)
     if noise_class is None:
