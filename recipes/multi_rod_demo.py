@@ -60,7 +60,7 @@ class MultiRodDemoConfig:
     video_size_px: int = 720
     """Width and height of demo.mp4, px."""
     out: Path | None = None
-    """Output directory; None = RUN/demo/<backend>-<directions>-a<actions>-seed<seed>."""
+    """Output directory; None = RUN/demo/<backend>-<physics>-<senses>-a<actions>-seed<seed>."""
     overwrite: bool = False
     """Replace the outputs of an earlier demo in --out."""
 

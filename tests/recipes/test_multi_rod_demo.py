@@ -111,3 +111,17 @@ def test_bad_settings_are_refused(tiny_run, args, message, capsys):
     with pytest.raises(SystemExit):  # tyro reports the config's ValueError and exits
         _recipe("multi_rod_demo").main([str(tiny_run), *args])
     assert message in " ".join(capsys.readouterr().err.split())
+
+
+def test_help_lists_every_setting(capsys):
+    import dataclasses
+
+    module = _recipe("multi_rod_demo")
+    with pytest.raises(SystemExit):
+        module.main(["--help"])
+    text = capsys.readouterr().out.replace("\n", " ").lower()
+    for cls, prefix in ((module.MultiRodDemoConfig, ""), (module.TeamConfig, "teams."),
+                        (module.SenseConfig, "sense.")):
+        for f in dataclasses.fields(cls):
+            if f.name not in ("run", "teams", "sense"):
+                assert f"--{prefix}{f.name.replace('_', '-')}" in text, f.name
