@@ -198,6 +198,13 @@ def detect(frame, calibration: Calibration, config: TrackingConfig | None = None
     no detections and a :class:`TrackingWarning`; doubtful detections are kept with a low
     quality and warned about. Malformed frames raise TypeError/ValueError.
     """
+    return _detect(frame, calibration, config)
+
+
+def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
+            prior_px: np.ndarray | None = None) -> Detections:
+    """:func:`detect`; with ``prior_px`` ((P, 2) x_px, y_px where robots were a moment ago) the
+    robots are fitted from there instead of searched for (see :meth:`_RobotFinder.find`)."""
     cfg = TrackingConfig() if config is None else config
     if not isinstance(cfg, TrackingConfig):
         raise TypeError(f"config must be a TrackingConfig, got {type(cfg).__name__}")
@@ -228,7 +235,7 @@ def detect(frame, calibration: Calibration, config: TrackingConfig | None = None
         if sat > 0.01:
             messages.append(f"{100 * sat:.1f}% of the pixels are saturated: lower the exposure")
     finder = _RobotFinder(dev, r_px, cfg)
-    c_px, quality = finder.find()
+    c_px, quality = finder.find(prior_px)
     dark = _dark_regions(dev, c_px, r_px, cfg, calibration)
     rods_px, rod_q, bubbles, rod_msgs = dark
     messages += rod_msgs
@@ -256,7 +263,7 @@ def detect(frame, calibration: Calibration, config: TrackingConfig | None = None
 
 def _warn_all(det: Detections) -> Detections:
     for m in det.warnings:
-        warnings.warn(m, TrackingWarning, stacklevel=3)
+        warnings.warn(m, TrackingWarning, stacklevel=4)  # the caller of detect() or Tracker.detect()
     return det
 
 
@@ -324,8 +331,12 @@ class _RobotFinder:
         out = arr[rows, cols]
         return out
 
-    def find(self) -> tuple[np.ndarray, np.ndarray]:
-        """-> (K, 3) x_px, y_px, heading angle in the image (rad); (K,) quality."""
+    def find(self, prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """-> (K, 3) x_px, y_px, heading angle in the image (rad); (K,) quality. ``prior``:
+        (P, 2) x_px, y_px where robots were a moment ago (moved less than a radius since): they
+        are fitted from there, and there is no search for others (see :meth:`_find_from`)."""
+        if prior is not None:
+            return self._find_from(np.asarray(prior, np.float64).reshape(-1, 2))
         cfg, r = self.cfg, self.r
         cand = self.candidates_mf(self.dev)
         if len(cand) == 0:
@@ -351,6 +362,86 @@ class _RobotFinder:
         heading = cap_fit + math.pi if cfg.cap_trails else cap_fit
         heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
         return np.stack([c_fit[:, 0], c_fit[:, 1], heading], -1), quality
+
+    def _find_from(self, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Robots fitted from their earlier positions (P, 2) px: a fit on the frame, then the
+        ones it rejects next to others are fitted again on the frame minus their neighbours,
+        and the crowded ones refitted as in :meth:`_deblend`. The matched-filter support of
+        each is its score's best cell next to the fitted centre."""
+        cfg, r = self.cfg, self.r
+        h, w = self.dev.shape
+        prior = prior[(prior[:, 0] > -r) & (prior[:, 0] < w - 1 + r) & (prior[:, 1] > -r) & (prior[:, 1] < h - 1 + r)]
+        if len(prior) == 0:
+            return np.zeros((0, 3)), np.zeros(0)
+        fitter = _TemplateFit(self.dev, r, self.pad)
+        c_fit, cap_fit, amp, ncc = fitter.fit(prior, self._cap_guess(self.dev, prior), iterations=2)
+        c_fit, cap_fit, amp, ncc = fitter.fit(c_fit, cap_fit, iterations=2, sample=fitter.last_sample)
+        ok, quality = self._accept(c_fit, cap_fit, amp, ncc, prior, self._score_at(self.dev, c_fit))
+        sure = ok & (quality >= cfg.min_quality)
+        if not cfg.deblend_passes or not sure.any():
+            sure = ok
+        keep = np.flatnonzero(sure)
+        keep = keep[_suppress_duplicates(c_fit[keep], quality[keep], _EXCLUSION * r)]
+        c_ok, cap_ok, amp_ok, q_ok = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
+        miss = np.flatnonzero(~sure)  # not found, or doubtful: hidden by neighbours?
+        if cfg.deblend_passes and len(c_ok):
+            residual = self.dev.copy()
+            fitter.subtract(residual, c_ok, cap_ok, amp_ok)
+            alone = np.zeros(0, np.int64)
+            if len(miss):  # fit them again on the frame without their neighbours
+                near = cKDTree(c_ok).query(prior[miss], k=1)[0] < 2.2 * r
+                alone = miss[~near & ok[miss]]  # doubtful ones with no neighbour: as they are
+                miss = miss[near]
+            if len(miss):
+                fit_new = _TemplateFit(residual, r, self.pad, fitter.template)
+                start = prior[miss]
+                n_c, n_cap, n_amp, n_ncc = fit_new.fit(start, self._cap_guess(residual, start))
+                n_ok, n_q = self._accept(n_c, n_cap, n_amp, n_ncc, start, self._score_at(residual, n_c))
+                n_ok &= cKDTree(c_ok).query(n_c, k=1)[0] > _EXCLUSION * r
+                # a doubtful robot keeps its first fit where the second is no better
+                first = ok[miss] & ~(n_ok & (n_q > quality[miss]))
+                n_c[first], n_cap[first], n_amp[first], n_q[first] = (
+                    c_fit[miss[first]], cap_fit[miss[first]], amp[miss[first]], quality[miss[first]])
+                n_ok |= first
+                n_c, n_cap, n_amp, n_q = n_c[n_ok], n_cap[n_ok], n_amp[n_ok], n_q[n_ok]
+            else:
+                n_c, n_cap, n_amp, n_q = np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0)
+            if len(miss) or len(alone):
+                n_c, n_cap = np.concatenate([n_c, c_fit[alone]]), np.concatenate([n_cap, cap_fit[alone]])
+                n_amp, n_q = np.concatenate([n_amp, amp[alone]]), np.concatenate([n_q, quality[alone]])
+                fitter.subtract(residual, n_c, n_cap, n_amp)
+                c_ok, cap_ok = np.concatenate([c_ok, n_c]), np.concatenate([cap_ok, n_cap])
+                amp_ok, q_ok = np.concatenate([amp_ok, n_amp]), np.concatenate([q_ok, n_q])
+            crowded = np.flatnonzero(~_isolated(c_ok, 2.2 * r))
+            if len(crowded):
+                out = fitter.fit_deblended(residual, c_ok[crowded], cap_ok[crowded], amp_ok[crowded])
+                c_ok[crowded], cap_ok[crowded], amp_ok[crowded] = out[0], out[1], out[2]
+            keep = _suppress_duplicates(c_ok, q_ok, _EXCLUSION * r)
+            c_ok, cap_ok, q_ok = c_ok[keep], cap_ok[keep], q_ok[keep]
+        heading = cap_ok + math.pi if cfg.cap_trails else cap_ok
+        heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
+        return np.stack([c_ok[:, 0], c_ok[:, 1], heading], -1), q_ok
+
+    def _score_at(self, img: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """(K,) the support (see :meth:`_support`) of robots at c (K, 2) px: the best matched-
+        filter score of the half-resolution cells around each centre."""
+        if len(c) == 0:
+            return np.zeros(0)
+        h, w = img.shape
+        half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        kernels, n = _shifted_kernels(0.5 * self.r)
+        cell = np.rint((c - 0.5) / 2.0).astype(np.int64) - n // 2  # the patch's corner
+        hh, ww = half.shape
+        x, y = cell[:, 0], cell[:, 1]
+        if ((x >= 0) & (x <= ww - n) & (y >= 0) & (y <= hh - n)).all():
+            patch = np.lib.stride_tricks.sliding_window_view(half, (n, n))[y, x]
+        else:
+            off = np.arange(n)
+            patch = half[np.clip(y[:, None, None] + off[None, :, None], 0, hh - 1),
+                         np.clip(x[:, None, None] + off[None, None, :], 0, ww - 1)]
+        resp = (patch.reshape(len(c), n * n) @ kernels).reshape(len(c), 3, 9)  # (K, kernel, cell)
+        best = (resp[:, 0] + np.hypot(resp[:, 1], resp[:, 2])).max(axis=1)  # the score's best cell
+        return best.astype(np.float64) / (2.0 * self.cfg.min_score)
 
     def _fit_accept(self, fitter: "_TemplateFit", cand: np.ndarray, support: np.ndarray):
         """Fit candidates (C, 2) px on the frame -> the accepted ones' (c, cap, amp, quality)."""
@@ -484,6 +575,24 @@ def _steerable_kernels(r: float):
     kc, ks = small(t1 * np.cos(phi)), small(t1 * np.sin(phi))
     ideal = float((k0 * k0).sum() + (kc * kc).sum())
     return k0, kc, ks, ideal
+
+
+@functools.lru_cache(maxsize=8)
+def _shifted_kernels(r: float) -> tuple[np.ndarray, int]:
+    """((n * n, 27) float32, n): the steerable kernels of :func:`_steerable_kernels` (divided by
+    the ideal score) placed at each cell of the 3 x 3 block in the middle of an (n, n) patch,
+    columns ordered (kernel, cell): one product gives the three responses at the nine cells."""
+    k0, kc, ks, ideal = _steerable_kernels(r)
+    m = k0.shape[0]
+    n = m + 2
+    out = np.zeros((3, 9, n, n), np.float32)
+    for i, k in enumerate((k0, kc, ks)):  # over the 3 kernels and 9 cells, once per radius
+        for dy in range(3):
+            for dx in range(3):
+                out[i, 3 * dy + dx, dy:dy + m, dx:dx + m] = k / np.float32(ideal)
+    out = np.ascontiguousarray(out.reshape(27, n * n).T)
+    out.setflags(write=False)
+    return out, n
 
 
 _EXCLUSION = 1.5  # two robots are never closer than this many radii (they would overlap)
@@ -903,14 +1012,20 @@ class Tracker:
         n_rods: number of rod slots.
         swap_margin_um: two links whose swap would cost less extra distance than this are
             reported as 'ambiguous' (default: one robot radius).
+        search_every: every this many frames the whole frame is searched for robots; in the
+            frames between, the robots tracked are fitted from where they were (they must move
+            less than a robot radius per frame) and nothing else is looked for, unless a slot's
+            robot is lost (then every frame is searched until it is found or freed). 1: search
+            every frame. A robot that comes into view is found within this many frames.
     """
 
     def __init__(self, calibration: Calibration, *, n_max: int, max_step_um: float,
                  config: TrackingConfig | None = None, keep_frames: int = 5, n_rods: int = 1,
-                 swap_margin_um: float | None = None):
+                 swap_margin_um: float | None = None, search_every: int = 4):
         if not isinstance(calibration, Calibration):
             raise TypeError(f"calibration must be a Calibration, got {type(calibration).__name__}")
-        for name, v, lo in (("n_max", n_max, 1), ("keep_frames", keep_frames, 0), ("n_rods", n_rods, 0)):
+        for name, v, lo in (("n_max", n_max, 1), ("keep_frames", keep_frames, 0), ("n_rods", n_rods, 0),
+                            ("search_every", search_every, 1)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"Tracker {name} must be an int >= {lo}, got {v!r}")
         if isinstance(max_step_um, bool) or not isinstance(max_step_um, (int, float)) or not (
@@ -921,6 +1036,7 @@ class Tracker:
         if not isinstance(self.config, TrackingConfig):
             raise TypeError(f"config must be a TrackingConfig, got {type(self.config).__name__}")
         self.n_max, self.n_rods, self.keep_frames = int(n_max), int(n_rods), int(keep_frames)
+        self.search_every = int(search_every)
         self.max_step_um = float(max_step_um)
         self.swap_margin_um = (0.5 * self.config.robot_diameter_um if swap_margin_um is None
                                else float(swap_margin_um))
@@ -935,11 +1051,25 @@ class Tracker:
         self._rod_seen = np.zeros(self.n_rods, bool)
         self._rod_missed = np.zeros(self.n_rods, np.int64)
         self._t_s: float | None = None
+        self._since_search = 0  # frames fitted from the tracked positions since the last search
 
     def update(self, frame, t_s: float) -> TrackState:
         """Detect in ``frame`` ((H, W) grayscale) taken at ``t_s`` (s, increasing) and link."""
         self._check_time(t_s)
-        return self.update_detections(detect(frame, self.calibration, self.config), t_s)
+        return self.update_detections(self.detect(frame), t_s)
+
+    def detect(self, frame) -> Detections:
+        """:func:`detect` for the next frame, or (between the searches of ``search_every``)
+        the tracked robots fitted from where they were; link the result with
+        :meth:`update_detections`."""
+        prior_px = None
+        lost = (self._assigned & (self._missed > 0)).any()
+        if self._since_search + 1 < self.search_every and self._assigned.any() and not lost:
+            prior_px = self.calibration.um_to_px(self._pos[self._assigned, :2])
+            self._since_search += 1
+        else:
+            self._since_search = 0
+        return _detect(frame, self.calibration, self.config, prior_px)
 
     def _check_time(self, t_s) -> None:
         if isinstance(t_s, bool) or not isinstance(t_s, (int, float, np.integer, np.floating)) or not math.isfinite(t_s):

@@ -258,3 +258,60 @@ def test_hidden_rod_is_found_again_where_it_moved():
         assert not s.rod_present[0]
     s = tracker.update_detections(rods([8.0, 0.0, 0.05]), 4.0)  # 8 um away, phi wrapped past pi
     assert s.rod_present[0] and np.allclose(s.rods_um[0], [8.0, 0.0, np.pi + 0.05])
+
+
+def _packed_group(k):
+    """The packed scene of test_robots_packed_along_the_rod_are_found drifting 0.4 um and turning
+    0.03 rad per frame: (robots (52, 3), rods (1, 3)) at frame k."""
+    xs = np.arange(-45.0, 46.0, 6.15)
+    rows = [np.c_[xs, np.full_like(xs, -20.0 + side * 6.15)] for side in (1, -1)]
+    rows.append(np.c_[xs[:-1] + 3.075, np.full(len(xs) - 1, -20.0 + 6.15 + 5.33)])
+    lone = np.c_[np.arange(-50.0, 51.0, 14.0), np.full(8, 40.0)]
+    xy = np.concatenate(rows + [lone]) + [0.4 * k, 0.0]
+    theta = np.random.default_rng(4).uniform(-np.pi, np.pi, len(xy)) + 0.03 * k
+    return np.c_[xy, theta], np.array([[0.4 * k, -20.0, 0.0]])
+
+
+def test_tracker_fitting_from_tracked_positions_matches_searching():
+    """search_every > 1 (fit the tracked robots, search every few frames) finds and places
+    what a search of every frame does, packed robots included, with the same identities."""
+    cam = MicroscopeCamera(CAL, SHAPE, seed=6)
+    frames = [cam.render(*_packed_group(k)) for k in range(6)]
+    states = {}
+    for every in (1, 4):
+        tracker = Tracker(CAL, n_max=64, max_step_um=3.0, search_every=every)
+        states[every] = [tracker.update(f, 0.3 * k) for k, f in enumerate(frames)]
+    for k, (a, b) in enumerate(zip(states[1], states[4])):
+        robots, rods = _packed_group(k)
+        found = []
+        for s in (a, b):
+            r, c, d = _match(robots, s.robots_um[s.present])
+            found.append(len(r))
+            assert s.present.sum() == len(r)  # no false ones
+            assert np.percentile(d, 95) < 0.3  # the issue's 95th-percentile bound
+            e = np.degrees(np.abs(np.angle(np.exp(1j * (s.robots_um[s.present][c, 2] - robots[r, 2])))))
+            assert np.percentile(e, 95) < 15.0  # the issue's orientation bound
+            assert (s.quality[s.present] > 0.5).all()
+        assert found[1] >= found[0] >= len(robots) - 1  # as many as a search finds (one miss at most, as above)
+        assert np.array_equal(a.present, b.present)  # the same slots, hence the same identities
+        # a search refits packed robots twice, the tracked path once: they differ by the fit's own
+        # scatter (median well under the position target's median, none beyond its p95 much)
+        diff = np.hypot(*(a.robots_um[a.present, :2] - b.robots_um[b.present, :2]).T)
+        assert np.median(diff) < 0.05 and diff.max() < 0.4
+        assert np.allclose(a.rods_um, b.rods_um, atol=0.05)  # rods are searched for in every frame
+
+
+def test_tracker_finds_a_robot_that_comes_into_view_at_the_next_search():
+    cam = MicroscopeCamera(CAL, SHAPE, seed=9)
+    tracker = Tracker(CAL, n_max=8, max_step_um=3.0, search_every=3)
+    robots = np.array([[-30.0, 20.0, 0.5], [20.0, -10.0, -1.0]])
+    newcomer = np.array([[10.0, 30.0, 2.0]])
+    seen = []
+    for k in range(6):
+        shown = robots if k < 1 else np.r_[robots, newcomer]  # it appears in frame 1
+        s = tracker.update(cam.render(shown), 0.3 * k)
+        seen.append(int(s.present.sum()))
+    # frames 1 and 2 fit the two tracked robots only; frame 3 searches and finds the third
+    assert seen == [2, 2, 2, 3, 3, 3]
+    with pytest.raises(ValueError, match="search_every"):
+        Tracker(CAL, n_max=3, max_step_um=1.0, search_every=0)
