@@ -45,6 +45,9 @@ def single_rod_omega(run: Path, physics: str, n_agents: int, actions: int, episo
     from swarm_rl.envs import make_env
     from swarm_rl.evaluation import evaluate
 
+    import torch
+
+    torch.manual_seed(0)  # the policy samples its actions
     policy, options = load_run(run, expect={"task": "rotation"})
     options = {**options, "n_agents": n_agents, "physics": physics, "max_steps": actions}
     options.pop("task")
