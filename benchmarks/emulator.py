@@ -104,6 +104,7 @@ def cpu_split(env, frames_per_action: float, repeats: int = 5) -> None:
     total = (physics + camera + tracking) * frames_per_action
     print(f"  CPU per action, each stage alone ({frames_per_action:.0f} frames): physics "
           f"{physics * frames_per_action:.3f} s, camera {camera * frames_per_action:.3f} s, tracking "
+          f"(a full search every frame) "
           f"{tracking * frames_per_action:.3f} s; sum {total:.3f} s = "
           f"{env.backend.control.action_period_s / total:.1f}x real time")
 

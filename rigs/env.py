@@ -29,7 +29,7 @@ from swarm_rl.rigs.clock import Clock
 from swarm_rl.rigs.control import STATIONARY, ActionLoop, ControlConfig, run_action
 from swarm_rl.rigs.safety import Interlock, InterlockConfig, WatchdogTimeout
 from swarm_rl.rigs.spots import N_ACTIONS
-from swarm_rl.rigs.tracking import Tracker, TrackingConfig, detect
+from swarm_rl.rigs.tracking import Tracker, TrackingConfig
 
 __all__ = ["RigEnv", "RigBackend", "make_rig_env", "RIG", "RIG_METRICS", "RigAborted"]
 
@@ -188,7 +188,7 @@ class RigEnv(EnvBase):
         """(t_s, poses (N, 3), tracked (N,), TrackState), or None for an unusable frame."""
         t0 = time.perf_counter()
         try:
-            det = detect(frame, self.tracker.calibration, self.tracker.config)
+            det = self.tracker.detect(frame)  # a full search, or the tracked robots refitted
         except (TypeError, ValueError) as err:
             log.warning("rig: frame at %.3f s is unusable (%s); skipped", t_s, err)
             return None
