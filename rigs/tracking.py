@@ -417,6 +417,24 @@ class _RobotFinder:
                 out = fitter.fit_deblended(residual, c_ok[crowded], cap_ok[crowded], amp_ok[crowded])
                 c_ok[crowded], cap_ok[crowded], amp_ok[crowded] = out[0], out[1], out[2]
             keep = _suppress_duplicates(c_ok, q_ok, _EXCLUSION * r)
+            c_ok, cap_ok, amp_ok, q_ok = c_ok[keep], cap_ok[keep], amp_ok[keep], q_ok[keep]
+        # a robot that moved far may pull its fit onto its outline: look for it around where it was
+        gone = prior[cKDTree(c_ok).query(prior, k=1)[0] > r] if len(c_ok) else prior
+        if len(gone):
+            cand, support = [], []
+            for p in gone:  # over the robots not found, few
+                cand.append(self._candidates_near(self.dev, p[None]))
+                support.append(self._support())
+            cand, support = np.concatenate(cand), np.concatenate(support)
+            if len(c_ok) and len(cand):
+                far = cKDTree(c_ok).query(cand, k=1)[0] > _OUTLINE * r
+                cand, support = cand[far], support[far]
+            more = self._fit_accept(fitter, cand, support)
+            if len(c_ok) and len(more[0]):
+                far = cKDTree(c_ok).query(more[0], k=1)[0] > _EXCLUSION * r
+                more = tuple(a[far] for a in more)
+            c_ok, cap_ok, amp_ok, q_ok = (np.concatenate([a, b]) for a, b in zip((c_ok, cap_ok, amp_ok, q_ok), more))
+            keep = _suppress_duplicates(c_ok, q_ok, _EXCLUSION * r)
             c_ok, cap_ok, q_ok = c_ok[keep], cap_ok[keep], q_ok[keep]
         heading = cap_ok + math.pi if cfg.cap_trails else cap_ok
         heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
