@@ -86,14 +86,16 @@ class MultiRodDemoConfig:
 def make_backend(cfg: MultiRodDemoConfig, trained: dict):
     """The backend cfg names, with the physics the policy was trained with (fields it changed)."""
     if cfg.backend == "emulator":
-        raise NotImplementedError("--backend emulator needs swarm_rl.rigs.emulator (the rig emulator), "
-                                  "which this installation does not have yet; use --backend sim")
+        raise NotImplementedError("--backend emulator is not wired into the multi-rod demo yet: it needs "
+                                  "a DemoBackend over swarm_rl.rigs.emulator (a RigEnv of the multi_rod "
+                                  "task); use --backend sim")
     if cfg.backend == "rig":
         if cfg.rig_config is None:
             raise ValueError("--backend rig needs --rig-config FILE (camera source, laser driver, "
                              "calibration, spot config)")
-        raise NotImplementedError("--backend rig needs swarm_rl.rigs' RigEnv and a rig config loader, "
-                                  "which this installation does not have yet; use --backend sim")
+        raise NotImplementedError("--backend rig is not wired into the multi-rod demo yet: it needs a "
+                                  "DemoBackend over swarm_rl.rigs' RigEnv built from the rig config; "
+                                  "use --backend sim")
     import dataclasses
 
     from swarm_rl.envs.deployment import SimBackend
