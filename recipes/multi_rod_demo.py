@@ -2,12 +2,15 @@
 
     python recipes/multi_rod_demo.py RUN --backend sim --directions +1 -1 +1 --actions 25
     python recipes/multi_rod_demo.py RUN --backend sim --directions +1 -1 --physics reference
+    python recipes/multi_rod_demo.py RUN --backend emulator --directions -1 -1 +1
+    python recipes/multi_rod_demo.py RUN --backend rig --rig-config rig.toml --directions +1 -1
 
 RUN is a rotation run directory (recipes/rotation.py). One trained policy serves both senses:
 a team whose rod turns the wrong way switches to the policy's mirror image
 (``swarm_rl.multirod.SenseConfig`` says when). Writes rods.csv, demo.mp4, tb/ and summary.json
 into --out (default RUN/demo/<settings>) and prints one line per rod. Ctrl-C stops cleanly,
-keeping the recording. Wiring only: ``swarm_rl.multirod`` + ``swarm_rl.envs.deployment``.
+keeping the recording (and the laser off). Wiring only: ``swarm_rl.multirod`` +
+``swarm_rl.envs.deployment`` (sim) or ``swarm_rl.rigs.env.make_rig_env`` (emulator, rig).
 """
 
 from __future__ import annotations
@@ -30,7 +33,8 @@ class MultiRodDemoConfig:
     run: Annotated[Path, tyro.conf.Positional]
     """Rotation run directory (or its checkpoint.pt)."""
     backend: Literal["sim", "emulator", "rig"] = "sim"
-    """Where to run: the simulator; the rig emulator (swarm_rl.rigs.emulator); the rig (--rig-config)."""
+    """Where to run: the simulator (the physics engine); the rig emulator (swarm_rl.rigs.emulator:
+    camera frames, tracking, spots); the rig (--rig-config). Emulator and rig run through a RigEnv."""
     directions: tuple[int, ...] = (1, -1, 1)
     """Commanded sense per rod, +1 (CCW) or -1 (CW); their number is the number of rods R."""
     actions: int = 25
@@ -53,6 +57,9 @@ class MultiRodDemoConfig:
     """Take the most likely action instead of sampling (the authors sampled)."""
     rig_config: Path | None = None
     """Rig configuration file (camera source, laser driver, calibration, spots) for --backend rig."""
+    emulator_frame_px: int | None = None
+    """Emulator frame size (square), px, at its 0.6 um/px; None: its default (1024 px, 614 um).
+    The rods and teams must fit in the field."""
     video: bool = True
     """Write demo.mp4."""
     video_fps: float = 5.0
@@ -84,30 +91,38 @@ class MultiRodDemoConfig:
 
 
 def make_backend(cfg: MultiRodDemoConfig, trained: dict):
-    """The backend cfg names, with the physics the policy was trained with (fields it changed)."""
-    if cfg.backend == "emulator":
-        raise NotImplementedError("--backend emulator is not wired into the multi-rod demo yet: it needs "
-                                  "a DemoBackend over swarm_rl.rigs.emulator (a RigEnv of the multi_rod "
-                                  "task); use --backend sim")
-    if cfg.backend == "rig":
-        if cfg.rig_config is None:
-            raise ValueError("--backend rig needs --rig-config FILE (camera source, laser driver, "
-                             "calibration, spot config)")
-        raise NotImplementedError("--backend rig is not wired into the multi-rod demo yet: it needs a "
-                                  "DemoBackend over swarm_rl.rigs' RigEnv built from the rig config; "
-                                  "use --backend sim")
+    """(backend, physics params) for cfg's backend, with the physics fields the policy was
+    trained with changed as in training."""
     import dataclasses
 
-    from swarm_rl.envs.deployment import SimBackend
     from swarm_rl.envs.physics import PhysicsParams
     from swarm_rl.envs.tasks import DEFAULT_FR_ROD
 
     fields = {f.name for f in dataclasses.fields(PhysicsParams)} - {"name"}
     overrides = {k: v for k, v in trained.items() if k in fields}
     overrides.setdefault("fr_rod", DEFAULT_FR_ROD["multi_rod"])
-    params = getattr(PhysicsParams, cfg.physics)(**overrides)
     sizes = cfg.team_sizes or (cfg.robots_per_rod,) * len(cfg.directions)
-    return SimBackend(params, sizes, rod_spacing_um=cfg.rod_spacing_um, seed=cfg.seed), params
+    if cfg.backend == "sim":
+        from swarm_rl.envs.deployment import SimBackend
+
+        params = getattr(PhysicsParams, cfg.physics)(**overrides)
+        return SimBackend(params, sizes, rod_spacing_um=cfg.rod_spacing_um, seed=cfg.seed), params
+    if cfg.physics != "experiment":
+        raise ValueError(f"--backend {cfg.backend} runs the experiment's physics; --physics "
+                         f"{cfg.physics} is for --backend sim")
+    if cfg.backend == "rig" and cfg.rig_config is None:
+        raise ValueError("--backend rig needs --rig-config FILE (camera source, laser driver, "
+                         "calibration, spot config)")
+    from swarm_rl.multirod import EnvBackend
+    from swarm_rl.rigs.env import make_rig_env
+
+    rig = {"frame_px": cfg.emulator_frame_px} if cfg.backend == "emulator" and cfg.emulator_frame_px else {}
+    env = make_rig_env("multi_rod", n_agents=sum(sizes), n_rods=len(sizes), teams=tuple(sizes),
+                       senses=tuple(cfg.directions), rod_spacing_um=cfg.rod_spacing_um,
+                       backend="emulator" if cfg.backend == "emulator" else cfg.rig_config,
+                       seed=cfg.seed, max_steps=cfg.actions + 1, **overrides, **rig)
+    return EnvBackend(env, rod_length_um=env.params.rod_length_um,
+                      seconds_per_action=env.params.action_duration_s), env.params
 
 
 def main(args: list[str] | None = None):
@@ -125,20 +140,26 @@ def main(args: list[str] | None = None):
     policy, trained = load_run(cfg.run, expect={"task": "rotation"})
     options = {k: v for k, v in trained.items() if k in RotationConfig.option_names()}
     task_cfg = RotationConfig(n_agents=trained["n_agents"], **options)
-    backend, params = make_backend(cfg, trained)
     out = cfg.out_dir()
     if (out / "rods.csv").exists() and not cfg.overwrite:
         raise FileExistsError(f"{out} already holds a demo (rods.csv); pass --overwrite or --out")
     torch.manual_seed(cfg.seed)
-    layout = ObservationLayout(cones=task_cfg.cones, blocks=2)  # robots block, rod block
-    observer = ConeObserver(task_cfg.cones, task_cfg.cone_angle_rad, params.rod_length_um, params.n_beads)
-    pilot = MultiRodPilot(MirroredPolicy(policy, layout), observer,
-                          TeamAssigner(cfg.teams, params.rod_length_um),
-                          SenseController(cfg.sense, cfg.directions), deterministic=cfg.deterministic)
-    recorders = [RodLog(out)]
-    if cfg.video:
-        recorders.append(DemoVideo(out / "demo.mp4", rod_length_um=params.rod_length_um,
-                                   n_beads=params.n_beads, fps=cfg.video_fps, size_px=cfg.video_size_px))
+    backend, params = make_backend(cfg, trained)  # from here on, run_demo or close it
+    try:
+        layout = ObservationLayout(cones=task_cfg.cones, blocks=2)  # robots block, rod block
+        observer = ConeObserver(task_cfg.cones, task_cfg.cone_angle_rad, params.rod_length_um,
+                                params.n_beads)
+        pilot = MultiRodPilot(MirroredPolicy(policy, layout), observer,
+                              TeamAssigner(cfg.teams, params.rod_length_um),
+                              SenseController(cfg.sense, cfg.directions), deterministic=cfg.deterministic)
+        recorders = [RodLog(out)]
+        if cfg.video:
+            recorders.append(DemoVideo(out / "demo.mp4", rod_length_um=params.rod_length_um,
+                                       n_beads=params.n_beads, fps=cfg.video_fps,
+                                       size_px=cfg.video_size_px))
+    except BaseException:
+        backend.close()
+        raise
     result = run_demo(backend, pilot, cfg.actions, recorders)
     summary = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "physics": params.name,
                "actions": result.actions, "interrupted": result.interrupted,
@@ -156,6 +177,6 @@ if __name__ == "__main__":
 
     try:
         res = main()
-    except (CheckpointError, FileExistsError, NotImplementedError, ValueError) as e:
+    except (CheckpointError, OSError, ValueError) as e:  # bad run, out dir, rig config, settings
         sys.exit(f"error: {e}")
     sys.exit(130 if res.interrupted else 0)

@@ -24,7 +24,7 @@ from swarm_rl import keys as K
 from swarm_rl.mirror import MIRROR_KEY, MirroredPolicy
 
 __all__ = ["TeamConfig", "TeamAssigner", "SenseConfig", "SenseController", "DemoState",
-           "DemoBackend", "DemoRecorder", "RodLog", "RodSummary", "DemoResult", "MultiRodPilot",
+           "DemoBackend", "EnvBackend", "DemoRecorder", "RodLog", "RodSummary", "DemoResult", "MultiRodPilot",
            "run_demo", "rod_segment_distance", "rod_turn", "CSV_COLUMNS"]
 
 CSV_COLUMNS = ("action", "time_s", "rod", "angle_rad", "commanded")
@@ -246,6 +246,53 @@ class DemoBackend(Protocol):
     def step(self, actions: np.ndarray) -> DemoState: ...
 
     def close(self) -> None: ...
+
+
+class EnvBackend:
+    """A batch-[1] TorchRL env with the swarm key contract (``swarm_rl.keys``: the sim's
+    ``SwarmEnv``, the rig's ``RigEnv`` on the emulator or on hardware) as a :class:`DemoBackend`.
+
+    Only the physical state is read back (``("state", "robots")``, ``("state", "rods")``,
+    ``("agents", "present")``); the demo perceives it itself, with its own teams. The env's
+    episode must outlast the demo (``max_steps``); an env that ends it (a rig that lost its
+    tracking aborts with the laser off) raises RuntimeError. ``time_s`` advances
+    ``seconds_per_action`` per action; ``close`` closes the env (laser off on a rig).
+    """
+
+    def __init__(self, env, *, rod_length_um: float, seconds_per_action: float) -> None:
+        if tuple(env.batch_size) != (1,):
+            raise ValueError(f"EnvBackend needs an env of batch [1], got {list(env.batch_size)}")
+        self.env, self.rod_length_um = env, float(rod_length_um)
+        self.seconds_per_action = float(seconds_per_action)
+        self._td = None
+        self._actions = 0
+
+    def _state(self, td) -> DemoState:
+        return DemoState(robots=td.get(K.ROBOTS)[0].numpy().astype(np.float64),
+                         rods=td.get(K.RODS)[0].numpy().astype(np.float64),
+                         present=td.get((K.AGENTS, K.PRESENT))[0].numpy().astype(bool),
+                         time_s=self._actions * self.seconds_per_action)
+
+    def reset(self) -> DemoState:
+        self._actions = 0
+        self._td = self.env.reset()
+        return self._state(self._td)
+
+    def step(self, actions) -> DemoState:
+        if self._td is None:
+            raise RuntimeError("EnvBackend.step called before reset()")
+        td = self._td.clone(recurse=False)
+        td.set((K.AGENTS, K.ACTION), torch.as_tensor(np.asarray(actions, np.int64))[None])
+        nxt = self.env.step(td).get("next")
+        self._actions += 1
+        self._td = nxt
+        if bool(nxt.get("done").any()):
+            raise RuntimeError(f"the env ended its episode after {self._actions} demo actions "
+                               "(max_steps reached, or the rig aborted with the laser off)")
+        return self._state(nxt)
+
+    def close(self) -> None:
+        self.env.close()
 
 
 Observer = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]

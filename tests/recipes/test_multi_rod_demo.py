@@ -1,5 +1,5 @@
-"""recipes/multi_rod_demo.py end to end on the simulator with a policy trained for the test:
-outputs (rods.csv, demo.mp4, TensorBoard), commanded senses obeyed, backends not yet wired."""
+"""recipes/multi_rod_demo.py end to end on the simulator and on the rig emulator: outputs
+(rods.csv, demo.mp4, TensorBoard), commanded senses obeyed with a policy trained for the test."""
 
 import csv
 import importlib.util
@@ -93,15 +93,34 @@ def test_two_rods_commanded_opposite_senses_turn_in_opposite_senses(trained_run,
     assert sorted(rod.switches > 0 for rod in result.rods) == [False, True]
 
 
-def test_emulator_and_rig_backends_fail_clearly_until_they_exist(tiny_run, tmp_path):
+def test_demo_runs_end_to_end_on_the_emulator(tiny_run, tmp_path):
+    # 2 rods of 3 robots, 640 px frames (384 um: both teams in view), 2 actions of 33 frames
+    out = tmp_path / "emulator"
+    result = _recipe("multi_rod_demo").main([str(tiny_run), "--backend", "emulator", "--directions", "+1",
+                                             "-1", "--actions", "2", "--robots-per-rod", "3",
+                                             "--emulator-frame-px", "640", "--video-size-px", "160",
+                                             "--out", str(out)])
+    assert result.actions == 2 and [r.commanded for r in result.rods] == [1, -1]
+    assert sum(r.team_size for r in result.rods) == 6  # every robot tracked and in a team
+    rows = list(csv.DictReader(open(out / "rods.csv")))
+    assert len(rows) == 3 * 2 and [float(r["time_s"]) for r in rows[::2]] == [0.0, 10.0, 20.0]
+    assert json.loads((out / "summary.json").read_text())["physics"] == "experiment"
+    import cv2
+
+    assert int(cv2.VideoCapture(str(out / "demo.mp4")).get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+
+
+def test_rig_backend_needs_a_readable_rig_config(tiny_run, tmp_path):
     demo = _recipe("multi_rod_demo")
-    with pytest.raises(NotImplementedError, match="swarm_rl.rigs.emulator"):
-        demo.main([str(tiny_run), "--backend", "emulator", "--out", str(tmp_path / "a")])
     with pytest.raises(ValueError, match="--rig-config"):
-        demo.main([str(tiny_run), "--backend", "rig", "--out", str(tmp_path / "b")])
-    with pytest.raises(NotImplementedError, match="RigEnv"):
-        demo.main([str(tiny_run), "--backend", "rig", "--rig-config", str(tmp_path / "rig.toml"),
-                   "--out", str(tmp_path / "c")])
+        demo.main([str(tiny_run), "--backend", "rig", "--out", str(tmp_path / "a")])
+    bad = tmp_path / "rig.toml"
+    bad.write_text("source = [unclosed")
+    with pytest.raises(ValueError, match="not a valid TOML file"):
+        demo.main([str(tiny_run), "--backend", "rig", "--rig-config", str(bad), "--out", str(tmp_path / "b")])
+    with pytest.raises(ValueError, match="--physics reference is for --backend sim"):
+        demo.main([str(tiny_run), "--backend", "emulator", "--physics", "reference", "--out", str(tmp_path / "c")])
+    assert not (tmp_path / "b" / "rods.csv").exists()  # nothing recorded before the backend exists
 
 
 @pytest.mark.parametrize("args, message", [(["--directions", "+1", "2"], "directions must be +1 or -1"),
