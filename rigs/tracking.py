@@ -446,14 +446,16 @@ class _RobotFinder:
         if len(c) == 0:
             return np.zeros(0)
         h, w = img.shape
-        half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
         kernels, n = _shifted_kernels(0.5 * self.r)
         cell = np.rint((c - 0.5) / 2.0).astype(np.int64) - n // 2  # the patch's corner
-        hh, ww = half.shape
+        hh, ww = h // 2, w // 2
         x, y = cell[:, 0], cell[:, 1]
         if ((x >= 0) & (x <= ww - n) & (y >= 0) & (y <= hh - n)).all():
-            patch = np.lib.stride_tricks.sliding_window_view(half, (n, n))[y, x]
+            # the half-resolution patches (2 x 2 means, as cv2.INTER_AREA) from the frame's own
+            full = np.lib.stride_tricks.sliding_window_view(img, (2 * n, 2 * n))[2 * y, 2 * x]
+            patch = full.reshape(len(c), n, 2, n, 2).mean(axis=(2, 4), dtype=np.float32)
         else:
+            half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
             off = np.arange(n)
             patch = half[np.clip(y[:, None, None] + off[None, :, None], 0, hh - 1),
                          np.clip(x[:, None, None] + off[None, None, :], 0, ww - 1)]
@@ -890,7 +892,8 @@ def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
     # erase the robots' discs (caps are dark too); mark them at full resolution
     _stamp(mask, np.rint(robots_px[:, :2] / 2 - 0.25).astype(np.int64), int(math.ceil((r_px + 1.5) / 2)), 0)
     _stamp(robot_mask, np.rint(robots_px[:, :2]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    # Grana's block-based labelling: the same labels as the default, its statistics ~3x faster
+    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
     s = cal.um_per_px
     length_px, width_px = cfg.rod_length_um / s, cfg.rod_width_um / s
     robot_area_half = math.pi * r_px * r_px / 4
