@@ -1,7 +1,7 @@
 """Multi-rod demo figures: per rod its commanded sense, turned angle and mean |omega|, next to
 the same policy's mean |omega| on a single rod with as many robots as one team.
 
-    python benchmarks/multi_rod.py RUN [--actions 25 100] [--senses +1-1+1 -1-1+1 +1-1]
+    python benchmarks/multi_rod.py RUN [--actions 25 100] [--senses=+1-1+1,-1-1+1,+1-1]
                                    [--robots-per-rod 30] [--seeds 0] [--physics experiment]
                                    [--single-episodes 10] [--video]
 
@@ -59,7 +59,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
     parser.add_argument("--actions", type=int, nargs="+", default=[25, 100])
-    parser.add_argument("--senses", type=_senses, nargs="+", default=[_senses(s) for s in ("+1-1+1", "-1-1+1", "+1-1")])
+    parser.add_argument("--senses", type=lambda text: [_senses(case) for case in text.split(",")],
+                        default="+1-1+1,-1-1+1,+1-1",
+                        help="cases, comma-separated, one sense per rod (write --senses=-1... when the "
+                             "first starts with a minus)")
     parser.add_argument("--robots-per-rod", type=int, default=30)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--physics", choices=["experiment", "reference"], default="experiment")
