@@ -315,3 +315,17 @@ def test_tracker_finds_a_robot_that_comes_into_view_at_the_next_search():
     assert seen == [2, 2, 2, 3, 3, 3]
     with pytest.raises(ValueError, match="search_every"):
         Tracker(CAL, n_max=3, max_step_um=1.0, search_every=0)
+
+
+def test_tracker_keeps_robots_that_move_far_between_searches():
+    """Robots stepping 2 um (4 px) a frame: a fit from the last position can slide onto the
+    robot's outline; the tracker then looks for it around there instead of losing it."""
+    cam = MicroscopeCamera(CAL, SHAPE, seed=10)
+    start = np.array([[-45.0, 30.0, 0.3], [-40.0, -5.0, 2.0], [-50.0, -30.0, -1.2], [-30.0, 45.0, -2.8]])
+    tracker = Tracker(CAL, n_max=6, max_step_um=3.0, search_every=100)
+    for k in range(10):
+        robots = start + [2.0 * k, 0.5 * k, 0.1 * k]
+        s = tracker.update(cam.render(robots), 0.3 * k)
+        r, c, d = _match(robots, s.robots_um[s.present])
+        assert len(r) == 4 and s.present.sum() == 4 and not any(e.kind == "lost" for e in s.events)
+        assert d.max() < 0.3  # the issue's 95th-percentile bound
