@@ -22,10 +22,10 @@ import tyro
 from swarm_rl.sweep import SweepConfig
 from swarm_rl.training import PPOConfig, TrainConfig
 
-PAPER = ((9, 20, 35, 70), (0.5, 1.0, 1.0, 0.8))
-"""The paper's normalised performance against N (MODEL.md §12.6: trained at about 35; about half
-at 9, unchanged at 20, maximal at the training size, decreasing beyond twice it; the 0.8 at 70
-marks only "decreasing", the paper gives no number)."""
+PAPER = ((9, 20, 35), (0.5, 1.0, 1.0))
+"""The paper's normalised performance against N where it gives numbers (MODEL.md §12.6: trained
+at about 35; about half at 9, unchanged at 20, maximal at the training size; beyond twice the
+training size it only says "decreases")."""
 
 
 @dataclass(frozen=True)
