@@ -45,7 +45,7 @@ class RobustnessConfig:
     n_agents: int | None = None
     """Swarm size of the evaluation; None = the training size."""
     eval_seed: int = 0
-    """Seed of the evaluation envs and of the malfunctions."""
+    """Seed of the evaluation envs, of the malfunctions and of the policy's action sampling."""
     physics: Literal["reference", "experiment"] | None = None
     """Physics preset of the evaluation; None = the one the policy was trained with."""
     study_dir: Path = Path("runs/studies/robustness")
@@ -92,6 +92,7 @@ def main(args: list[str] | None = None) -> list[dict]:
     from swarm_rl.envs import make_env
     from swarm_rl.envs.transforms import MalfunctionTransform
     from swarm_rl.sweep import RunSpec, run_study, write_rows
+    from swarm_rl.training import seed_everything
 
     run = cfg.run
     if run is None:
@@ -115,6 +116,7 @@ def main(args: list[str] | None = None) -> list[dict]:
         env = make_env("rotation", **options, num_envs=min(cfg.eval_envs, cfg.episodes), seed=seed)
         return TransformedEnv(env, MalfunctionTransform(p, seed=seed)) if p > 0 else env
 
+    seed_everything(cfg.eval_seed)  # the policy samples its actions from torch's generator
     rows = studies.malfunction_sweep(policy, make_eval_env, cfg.fractions, episodes=cfg.episodes,
                                      max_steps=cfg.max_steps, seed=cfg.eval_seed)
     for r in rows:

@@ -46,7 +46,7 @@ class ScalabilityConfig:
     eval_envs: int = 5
     """Envs simulated together."""
     eval_seed: int = 0
-    """Seed of the evaluation envs."""
+    """Seed of the evaluation envs and of the policy's action sampling."""
     physics: Literal["reference", "experiment"] | None = None
     """Physics preset of the evaluation; None = the one the policy was trained with."""
     study_dir: Path = Path("runs/studies/scalability")
@@ -90,6 +90,7 @@ def main(args: list[str] | None = None) -> list[dict]:
     from swarm_rl import load_run, studies
     from swarm_rl.envs import make_env
     from swarm_rl.sweep import RunSpec, run_study, write_rows
+    from swarm_rl.training import seed_everything
 
     def spec(name: str, n: int) -> RunSpec:
         return RunSpec(name, studies.train_run, dict(
@@ -114,6 +115,7 @@ def main(args: list[str] | None = None) -> list[dict]:
         return make_env("rotation", n_agents=n, **options, num_envs=min(cfg.eval_envs, cfg.episodes),
                         seed=seed)
 
+    seed_everything(cfg.eval_seed)  # the policy samples its actions from torch's generator
     trained_at = int(load_run(run).env_options["n_agents"])
     rows = studies.size_sweep(policy, make_eval_env, cfg.sizes, reference_size=trained_at,
                               episodes=cfg.episodes, max_steps=cfg.max_steps, seed=cfg.eval_seed)

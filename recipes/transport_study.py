@@ -49,7 +49,7 @@ class TransportStudyConfig:
     eval_envs: int = 10
     """Envs simulated together."""
     eval_seed: int = 0
-    """Seed of the evaluation envs (and of the fixed start)."""
+    """Seed of the evaluation envs (and of the fixed start) and of the action sampling."""
     near_um: float = 25.0
     """Distance that splits 'far' from 'near' in strategy.csv (the paper: rotation starts at
     about 25 um from the target centre)."""
@@ -102,6 +102,7 @@ def main(args: list[str] | None = None) -> dict:
     from swarm_rl.envs import make_env
     from swarm_rl.evaluation import evaluate
     from swarm_rl.sweep import RunSpec, run_study, write_rows
+    from swarm_rl.training import seed_everything
 
     def spec(name: str, n: int) -> RunSpec:
         return RunSpec(name, studies.train_run, dict(
@@ -123,6 +124,7 @@ def main(args: list[str] | None = None) -> dict:
         return make_env("transport", n_agents=n, **{**options, "max_steps": steps},
                         num_envs=min(cfg.eval_envs, episodes), seed=cfg.eval_seed)
 
+    seed_everything(cfg.eval_seed)  # the policy samples its actions from torch's generator
     size_rows, budget_rows = [], []
     policies = [("not retrained", policy, str(run))]
     policies += [(f"retrained-n{n}", load_run(cfg.study_dir / f"retrained-n{n}").policy,

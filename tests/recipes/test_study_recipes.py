@@ -52,6 +52,9 @@ def test_robustness_quick_on_a_trained_run(recipe, tiny_rotation_run, tmp_path):
     table = _rows(tmp_path / "robustness.csv")
     assert len(table) == 3 and {"normalised", "normalised_std", "net_normalised"} <= set(table[0])
     _png(tmp_path / "robustness.png")
+    again = recipe("robustness").main(["quick", "--run", str(tiny_rotation_run), "--max-steps", "6",
+                                       "--study-dir", str(tmp_path / "again")])
+    assert [r["abs_omega_mean"] for r in again] == [r["abs_omega_mean"] for r in rows]  # seeded
 
 
 def test_scalability_quick_with_retraining(recipe, tiny_rotation_run, tmp_path):
