@@ -29,7 +29,7 @@ from swarm_rl.rigs.spots import (PowerLimits, ScannerLimits, ScanSchedule, SpotP
 __all__ = [
     "LaserDriver", "DeviceTransform", "MemoryDriver", "RecordingDriver", "RecordedPattern",
     "replay", "replay_onto", "StreamDriver", "DriverError", "LateAcknowledgement",
-    "ProtocolError", "ScannerRejected", "MAGIC", "VERSION", "MsgType", "Status",
+    "ProtocolError", "ScannerRejected", "MAGIC", "VERSION", "MsgType", "Status", "SPOT_DTYPE",
     "encode_frame", "decode_header", "pack_pattern", "unpack_pattern", "pack_ack", "unpack_ack",
 ]
 
@@ -180,6 +180,10 @@ class _Driver:
                                   ("limits", self.limits, PowerLimits)):
             if not isinstance(value, kind):
                 raise TypeError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
+        if self.limits.max_total_uw > self.device.peak_power_uw:
+            log.warning("PowerLimits.max_total_uw = %s uW exceeds the scanner's peak power %s uW: "
+                        "patterns in between are refused by the schedule (laser off), not clamped",
+                        self.limits.max_total_uw, self.device.peak_power_uw)
         self._last = SpotPattern.empty()
         self._lock = threading.RLock()
         self._closed = False
@@ -289,22 +293,28 @@ class MemoryDriver(_Driver):
 
 # ---------------------------------------------------------------------------------- recorder
 LOG_FORMAT = "swarm_rl.laser_log"
+LOG_VERSION = 2
+"""Laser log version written (2: each pattern carries its scan schedule); 1 is still read."""
 
 
 @dataclass(frozen=True)
 class RecordedPattern:
-    """One entry of a laser log: clock time ``t_s``, ``event`` ("pattern", "off" or "close") and
-    the pattern in force from then on (empty for "off" and "close")."""
+    """One entry of a laser log: clock time ``t_s``, ``event`` ("pattern", "off" or "close"),
+    the pattern in force from then on (empty for "off" and "close") and the scan schedule that
+    realised it (dwell and amplitude per spot; None for "off" and "close", for a version-1 log,
+    or when the recorded driver keeps no schedule)."""
 
     t_s: float
     event: str
     pattern: SpotPattern
+    schedule: ScanSchedule | None = None
 
 
 class RecordingDriver:
     """Writes every change of the pattern in force, with its clock time, to a JSON-lines file
     (one header line, then one object per event, flushed at once), while passing everything to
-    ``inner`` (default: a ``MemoryDriver`` on the same clock and options). Read it with ``replay``."""
+    ``inner`` (default: a ``MemoryDriver`` on the same clock and options). Each pattern is written
+    with the inner driver's scan schedule (dwell steps and amplitudes). Read it with ``replay``."""
 
     def __init__(self, path, clock: Clock, inner: LaserDriver | None = None, **kwargs) -> None:
         if inner is not None and kwargs:
@@ -314,11 +324,16 @@ class RecordingDriver:
         self.path = os.fspath(path)
         self._write_lock = threading.Lock()  # the watchdog thread may record an off meanwhile
         self._file: IO[str] | None = open(self.path, "w", encoding="utf-8")
-        self._write({"format": LOG_FORMAT, "version": 1})
+        self._write({"format": LOG_FORMAT, "version": LOG_VERSION})
 
     @property
     def last_pattern(self) -> SpotPattern:
         return self.inner.last_pattern
+
+    @property
+    def schedule(self) -> ScanSchedule | None:
+        """The inner driver's schedule of the pattern in force (None when off or not kept)."""
+        return getattr(self.inner, "schedule", None)
 
     def _write(self, obj: dict) -> None:
         with self._write_lock:
@@ -327,15 +342,25 @@ class RecordingDriver:
             self._file.write(json.dumps(obj) + "\n")
             self._file.flush()
 
-    def _record(self, event: str, pattern: SpotPattern) -> None:
-        self._write({"t_s": self.clock.now_s(), "event": event, "pos_um": pattern.pos_um.tolist(),
-                     "power_uw": pattern.power_uw.tolist(), "owner": pattern.owner.tolist()})
+    def _record(self, event: str, pattern: SpotPattern, schedule: ScanSchedule | None = None) -> None:
+        entry = {"t_s": self.clock.now_s(), "event": event, "pos_um": pattern.pos_um.tolist(),
+                 "power_uw": pattern.power_uw.tolist(), "owner": pattern.owner.tolist()}
+        if schedule is not None:
+            entry["schedule"] = {"dwell_steps": schedule.dwell_steps.tolist(),
+                                 "amplitude": schedule.amplitude.tolist(),
+                                 "cycle_steps": schedule.cycle_steps,
+                                 "step_rate_hz": schedule.step_rate_hz,
+                                 "peak_power_uw": schedule.peak_power_uw}
+        self._write(entry)
 
     def send(self, pattern: SpotPattern) -> SpotPattern:
         if self._file is None:
             raise DriverError("RecordingDriver is closed")
         realised = self.inner.send(pattern)
-        self._record("pattern", realised)
+        schedule = self.schedule
+        if schedule is not None and len(schedule.dwell_steps) != realised.n_spots:
+            schedule = None  # not the schedule of this pattern (an inner driver of another kind)
+        self._record("pattern", realised, schedule)
         return realised
 
     def off(self) -> None:
@@ -377,8 +402,10 @@ def replay(path) -> Iterator[RecordedPattern]:
         header = json.loads(complete[0])
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}:1 is not a laser log header: {err}") from None
-    if not isinstance(header, dict) or header.get("format") != LOG_FORMAT or header.get("version") != 1:
-        raise ValueError(f"{path}:1: expected a {LOG_FORMAT} version 1 header, got {header!r}")
+    if (not isinstance(header, dict) or header.get("format") != LOG_FORMAT
+            or header.get("version") not in (1, LOG_VERSION)):
+        raise ValueError(f"{path}:1: expected a {LOG_FORMAT} version 1 or {LOG_VERSION} header, "
+                         f"got {header!r}")
     for number, line in enumerate(complete[1:], start=2):
         try:
             entry = json.loads(line)
@@ -388,9 +415,18 @@ def replay(path) -> Iterator[RecordedPattern]:
             pattern = SpotPattern(np.asarray(entry["pos_um"], np.float64).reshape(-1, 2),
                                   entry["power_uw"], entry["owner"])
             t_s = float(entry["t_s"])
-        except (ValueError, KeyError, TypeError) as err:
+            schedule = None
+            if entry.get("schedule") is not None:
+                sch = entry["schedule"]
+                schedule = ScanSchedule(np.asarray(sch["dwell_steps"], np.int64), int(sch["cycle_steps"]),
+                                        float(sch["step_rate_hz"]), float(sch["peak_power_uw"]),
+                                        np.asarray(sch["amplitude"], np.float64))
+                if len(schedule.dwell_steps) != pattern.n_spots:
+                    raise ValueError(f"schedule of {len(schedule.dwell_steps)} spots for a pattern "
+                                     f"of {pattern.n_spots}")
+        except (ValueError, KeyError, TypeError, AttributeError) as err:
             raise ValueError(f"{path}:{number}: malformed laser log entry: {err}") from None
-        yield RecordedPattern(t_s, event, pattern)
+        yield RecordedPattern(t_s, event, pattern, schedule)
 
 
 def replay_onto(path, driver: LaserDriver, clock: Clock) -> int:
@@ -413,12 +449,15 @@ def replay_onto(path, driver: LaserDriver, clock: Clock) -> int:
 # ---------------------------------------------------------------------------------- wire format
 MAGIC = b"SRLS"
 """First four bytes of every frame."""
-VERSION = 1
-"""Protocol version carried in every frame."""
+VERSION = 2
+"""Protocol version carried in every frame (2: an amplitude per spot)."""
 HEADER = struct.Struct("<4sBBHII")  # magic, version, type, flags, seq, payload_len
 CRC = struct.Struct("<I")
 PATTERN_HEAD = struct.Struct("<dIIdd")  # t_s, cycle_steps, n_spots, step_rate_hz, peak_power_uw
-SPOT = struct.Struct("<ffIfi")  # x_dev, y_dev, dwell_steps, power_uw, owner
+SPOT = struct.Struct("<ffIffi")  # x_dev, y_dev, dwell_steps, amplitude, power_uw, owner
+SPOT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("dwell", "<u4"), ("a", "<f4"), ("p", "<f4"),
+                       ("o", "<i4")])
+"""The spot record as a numpy structured type (same layout as ``SPOT``)."""
 ACK = struct.Struct("<IBBHI")  # acked_seq, status, laser_on, reserved, n_spots
 TIME = struct.Struct("<d")
 MAX_ACK_PAYLOAD = 256
@@ -486,33 +525,39 @@ def check_crc(head: bytes, payload: bytes, crc: bytes) -> None:
 
 def pack_pattern(t_s: float, schedule: ScanSchedule, spots_dev: np.ndarray,
                  pattern: SpotPattern) -> bytes:
-    """PATTERN payload: a 32-byte head and one 20-byte record per spot."""
+    """PATTERN payload: a 32-byte head and one 24-byte record per spot."""
     n = pattern.n_spots
     head = PATTERN_HEAD.pack(t_s, schedule.cycle_steps, n, schedule.step_rate_hz,
                              schedule.peak_power_uw)
-    rec = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("dwell", "<u4"), ("p", "<f4"), ("o", "<i4")])
+    rec = np.zeros(n, dtype=SPOT_DTYPE)
     rec["x"], rec["y"] = spots_dev[:, 0], spots_dev[:, 1]
-    rec["dwell"], rec["p"], rec["o"] = schedule.dwell_steps, pattern.power_uw, pattern.owner
+    rec["dwell"], rec["a"] = schedule.dwell_steps, schedule.amplitude
+    rec["p"], rec["o"] = pattern.power_uw, pattern.owner
     return head + rec.tobytes()
 
 
 def unpack_pattern(payload: bytes) -> tuple[float, int, float, float, np.ndarray]:
     """(t_s, cycle_steps, step_rate_hz, peak_power_uw, spots) of a PATTERN payload; spots is a
-    structured array with fields x, y (device units), dwell (steps), p (uW), o (owner). Raises
-    ProtocolError for a payload whose size, numbers or dwell sum do not add up."""
+    structured array with fields x, y (device units), dwell (steps), a (amplitude, fraction of the
+    peak power), p (uW), o (owner). Raises ProtocolError for a payload whose size, numbers,
+    amplitudes (finite, in (0, 1]) or dwell sum do not add up."""
     if len(payload) < PATTERN_HEAD.size:
         raise ProtocolError(f"PATTERN payload of {len(payload)} bytes is shorter than its head")
     t_s, cycle, n, rate, peak = PATTERN_HEAD.unpack_from(payload)
     if len(payload) != PATTERN_HEAD.size + n * SPOT.size:
         raise ProtocolError(f"PATTERN announces {n} spots but carries {len(payload)} bytes")
-    rec = np.frombuffer(payload, offset=PATTERN_HEAD.size, count=n,
-                        dtype=[("x", "<f4"), ("y", "<f4"), ("dwell", "<u4"), ("p", "<f4"), ("o", "<i4")])
+    rec = np.frombuffer(payload, offset=PATTERN_HEAD.size, count=n, dtype=SPOT_DTYPE)
     finite = all(math.isfinite(v) for v in (t_s, rate, peak))
     if not (finite and rate > 0 and peak > 0 and cycle > 0 and np.isfinite(rec["x"]).all()
             and np.isfinite(rec["y"]).all() and np.isfinite(rec["p"]).all()):
         raise ProtocolError("PATTERN carries non-finite or non-positive numbers")
     if (rec["dwell"] == 0).any() or int(rec["dwell"].sum()) > cycle:
         raise ProtocolError(f"PATTERN dwell steps {rec['dwell'].tolist()} do not fit a cycle of {cycle}")
+    bad = ~(np.isfinite(rec["a"]) & (rec["a"] > 0) & (rec["a"] <= 1))
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ProtocolError(f"PATTERN spot {k} has amplitude {float(rec['a'][k])!r}; it must be "
+                            f"finite and in (0, 1]")
     return t_s, cycle, rate, peak, rec
 
 

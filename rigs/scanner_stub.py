@@ -1,7 +1,8 @@
 """Reference implementation of the scanner controller's end of the laser stream protocol
 (``docs/rig_protocol.md``): what a lab's controller must do, runnable over loopback. The tests of
 ``rigs.drivers.StreamDriver`` talk to it; a lab can start from it for its own controller.
-It holds a virtual beam (``laser_on``, ``spots``) instead of driving hardware.
+It holds a virtual beam (``laser_on``, ``spots``: position, dwell and amplitude per spot) instead
+of driving hardware.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ import zlib
 import numpy as np
 
 from swarm_rl.rigs.clock import Clock, RealClock
-from swarm_rl.rigs.drivers import (CRC, HEADER, MAGIC, TIME, VERSION, MsgType, ProtocolError,
-                                   Status, check_host, encode_frame, pack_ack, recv_exact,
-                                   unpack_pattern)
+from swarm_rl.rigs.drivers import (CRC, HEADER, MAGIC, SPOT_DTYPE, TIME, VERSION, MsgType,
+                                   ProtocolError, Status, check_host, encode_frame, pack_ack,
+                                   recv_exact, unpack_pattern)
 
 __all__ = ["ScannerServer"]
 
@@ -62,9 +63,9 @@ class ScannerServer:
         self._thread = threading.Thread(target=self._run, name="ScannerServer", daemon=True)
         self.laser_on = False
         """Whether the virtual beam is on."""
-        self.spots = np.zeros(0, dtype=[("x", "<f4"), ("y", "<f4"), ("dwell", "<u4"), ("p", "<f4"),
-                                        ("o", "<i4")])
-        """The spots in force (structured array, device units)."""
+        self.spots = np.zeros(0, dtype=SPOT_DTYPE)
+        """The spots in force (structured array ``drivers.SPOT_DTYPE``: x, y in device units,
+        dwell steps, amplitude, power, owner)."""
         self.keepalive_s: float | None = None
         self.events: list[tuple[str, int, str]] = []
         """(message or event name, sequence number, status name) in order, for tests and logs."""

@@ -1,6 +1,7 @@
 """Laser spot patterns: from each robot's tracked pose and action to spots in um with average
 powers in uW (paper, Materials and Methods), the safety clamp on those powers, and the scan
-schedule that realises them on an acousto-optic deflector (dwell per spot within one cycle).
+schedule that realises them on an acousto-optic deflector (dwell and amplitude per spot within
+one cycle).
 
 Sits between the control loop (``rigs.control``, which picks the action per robot and frame) and
 the laser drivers (``rigs.drivers``, which send the schedule to the scanner). No time, no tracking.
@@ -233,12 +234,20 @@ def spot_pattern(poses_um, actions, present, config: SpotConfig) -> SpotPattern:
 # ---------------------------------------------------------------------------------- safety clamp
 @dataclass(frozen=True)
 class PowerLimits:
-    """Safety limits on average power at the sample, applied before every send. Frozen."""
+    """Safety limits on average power at the sample, applied before every send (the clamp runs
+    before the scan schedule, so whatever the policy or a bug asks for, no more reaches the
+    sample). ``max_spot_uw`` protects a robot and its surroundings from a single hot spot
+    (local boiling, a damaged cap, a stuck particle); ``max_total_uw`` protects the sample as a
+    whole from being heated by the sum of all spots (the field of view warming above the
+    mixture's demixing temperature everywhere, convection). The total must not exceed the
+    scanner's ``ScannerLimits.peak_power_uw``: a clamp above it never binds, and patterns between
+    the two are refused by the schedule instead (the laser then goes off). Frozen; validated."""
 
     max_spot_uw: float = 4.0
     """No spot above this average power, uW (the paper's strongest spot is 2.7 uW)."""
     max_total_uw: float = 600.0
-    """Summed average power of all spots, uW (200 robots driven forward need 540 uW)."""
+    """Summed average power of all spots, uW (200 robots driven forward need 540 uW); at most
+    the default peak power of 1000 uW."""
 
     def __post_init__(self) -> None:
         for key in ("max_spot_uw", "max_total_uw"):
@@ -259,25 +268,41 @@ def clamp_powers(pattern: SpotPattern, limits: PowerLimits) -> tuple[SpotPattern
 
 
 # ---------------------------------------------------------------------------------- scan schedule
+_REL_EPS = 2e-7
+"""Relative slack when rounding dwell steps: a few float32 ulps, so that powers read back from a
+float32 amplitude (a replayed log, the wire) give the same dwell steps again."""
+
+
 @dataclass(frozen=True)
 class ScannerLimits:
     """The deflector and laser: the beam steps from spot to spot at ``step_rate_hz``, holds each
-    spot a whole number of steps and repeats the cycle; a spot's average power is the peak power
-    times its share of the cycle. Frozen; validated."""
+    spot a whole number of steps at a fraction ``amplitude`` in (0, 1] of the peak power (the
+    acousto-optic deflector's diffracted power, set by its RF amplitude) and repeats the cycle.
+    A spot's average power is ``peak_power_uw * amplitude * dwell_steps / cycle_steps``: with the
+    defaults up to 1000 uW in total, over up to 1024 spots. Frozen; validated."""
 
     step_rate_hz: float = 100e3
     """Deflector position updates per second (the paper scans at 100 kHz)."""
-    peak_power_uw: float = 200.0
-    """Power at the sample while the beam rests on a spot, uW."""
+    peak_power_uw: float = 1000.0
+    """Power at the sample while the beam rests on a spot at full amplitude, uW. A lab setting:
+    measure it at the sample (beam parked, amplitude 1) and set it here; it bounds the summed
+    average power of all spots. The default carries the paper's largest swarm, 200 robots at
+    up to 2.8 uW each (560 uW), with room to spare."""
     cycle_s: float = 0.02
     """Length of one scan cycle, s; far below the ~100 ms relaxation of the demixing, so the
-    robots feel the average. With the defaults, 2000 steps: power resolution 0.1 uW."""
+    robots feel the average. With the defaults, 2000 steps."""
     min_dwell_steps: int = 1
-    """Shortest visit of a spot, in steps."""
+    """Shortest visit of a spot, in steps (at least the deflector's access time)."""
     max_spots_per_cycle: int = 1024
     """Most spots the controller accepts in one cycle."""
+    amplitude_bits: int | None = None
+    """Resolution of the controller's amplitude: None (default) takes it as the float32 of the
+    wire, so the requested powers are realised to float32 precision; an int b in 1..24 rounds it to a
+    multiple of 1 / (2^b - 1) (e.g. 14 for a 14-bit DDS amplitude word), and each spot must
+    then be realised within ``power_tolerance``."""
     power_tolerance: float = 0.05
-    """Largest relative error between requested and realised average power per spot."""
+    """Largest relative error between requested and realised average power per spot (binds only
+    with ``amplitude_bits``)."""
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -287,6 +312,10 @@ class ScannerLimits:
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name}.{key} must be an int >= 1, got {value!r}")
+        bits = self.amplitude_bits
+        if bits is not None and (not isinstance(bits, int) or isinstance(bits, bool)
+                                 or not 1 <= bits <= 24):
+            raise ValueError(f"{name}.amplitude_bits must be None or an int in 1..24, got {bits!r}")
         if self.cycle_steps < self.min_dwell_steps:
             raise ValueError(f"{name}: cycle_s * step_rate_hz = {self.cycle_steps} steps is shorter "
                              f"than min_dwell_steps = {self.min_dwell_steps}")
@@ -298,20 +327,41 @@ class ScannerLimits:
 
     @property
     def resolution_uw(self) -> float:
-        """Average power of one step per cycle, uW."""
+        """Average power of one step per cycle at full amplitude, uW."""
         return self.peak_power_uw / self.cycle_steps
+
+    @property
+    def max_spots(self) -> int:
+        """Most spots one cycle can hold: ``max_spots_per_cycle`` and the dwell limit."""
+        return min(self.max_spots_per_cycle, self.cycle_steps // self.min_dwell_steps)
 
 
 @dataclass(frozen=True, eq=False)
 class ScanSchedule:
-    """One scan cycle: spot k is visited for ``dwell_steps[k]`` steps (S,) int64, in pattern
-    order; the rest of the ``cycle_steps`` the beam is blanked. ``power_uw`` (S,) is the realised
-    average power, uW."""
+    """One scan cycle: spot k is visited for ``dwell_steps[k]`` steps (S,) int64 at ``amplitude[k]``
+    (S,) float64 (fraction of the peak power, in (0, 1]; default all 1; sent as float32), in
+    pattern order; the rest of the ``cycle_steps`` the beam is blanked. ``power_uw`` (S,) is the
+    realised average power, uW."""
 
     dwell_steps: np.ndarray
     cycle_steps: int
     step_rate_hz: float
     peak_power_uw: float
+    amplitude: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        dwell = np.asarray(self.dwell_steps, dtype=np.int64)
+        amp = (np.ones(len(dwell)) if self.amplitude is None
+               else np.asarray(self.amplitude, dtype=np.float64))
+        if dwell.ndim != 1 or amp.shape != dwell.shape:
+            raise ValueError(f"ScanSchedule: dwell_steps {dwell.shape} and amplitude {amp.shape} "
+                             f"must be two (S,) arrays")
+        if not (np.isfinite(amp).all() and (amp > 0).all() and (amp <= 1).all()):
+            raise ValueError(f"ScanSchedule.amplitude must be finite and in (0, 1], got {amp}")
+        for key, arr in (("dwell_steps", dwell), ("amplitude", amp)):
+            arr = arr.copy()
+            arr.flags.writeable = False
+            object.__setattr__(self, key, arr)
 
     @property
     def dwell_s(self) -> np.ndarray:
@@ -321,42 +371,103 @@ class ScanSchedule:
     @property
     def power_uw(self) -> np.ndarray:
         """(S,) realised average power per spot, uW."""
-        return self.peak_power_uw * self.dwell_steps / self.cycle_steps
+        return self.peak_power_uw * self.amplitude * self.dwell_steps / self.cycle_steps
 
     @property
     def duty(self) -> float:
         """Fraction of the cycle the beam is on a spot."""
         return float(self.dwell_steps.sum()) / self.cycle_steps
 
+    @property
+    def power_fraction(self) -> float:
+        """Summed average power over the peak power: the share of the device's capacity in use."""
+        return float(self.power_uw.sum()) / self.peak_power_uw
+
+
+def _nearest_amplitude(amp: np.ndarray, power: np.ndarray, dwell: np.ndarray,
+                       device: ScannerLimits) -> np.ndarray:
+    """``amp`` (S,) moved by at most one float64 ulp so that ``peak * amp * dwell / cycle``
+    gives back ``power`` (S,) as closely as float64 allows (mostly exactly), within (0, 1]."""
+    cand = np.stack([amp, np.nextafter(amp, 0.0), np.nextafter(amp, 2.0)])  # (3, S)
+    cand = np.clip(cand, np.nextafter(0.0, 1.0), 1.0)
+    error = np.abs(device.peak_power_uw * cand * dwell / device.cycle_steps - power)
+    return cand[np.argmin(error, axis=0), np.arange(len(amp))]
+
+
+def _quantised(full_steps: np.ndarray, shortest: np.ndarray, longest: np.ndarray,
+               levels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per spot the dwell in ``shortest..longest`` (S,) and the amplitude level k / ``levels``
+    whose product comes closest to ``full_steps`` (S,) (ties: the longer dwell). Returns (dwell
+    (S,) int64, amplitude (S,) float64, 0 where even one level over the shortest dwell is too
+    much)."""
+    span = int((longest - shortest).max()) + 1
+    cand = shortest[:, None] + np.arange(span)[None, :]  # (S, span) candidate dwells
+    valid = cand <= longest[:, None]
+    level = np.minimum(np.rint(full_steps[:, None] / cand * levels), levels)
+    error = np.where(valid, np.abs(level * cand / levels - full_steps[:, None]), np.inf)
+    best = span - 1 - np.argmin(error[:, ::-1], axis=1)  # the last (longest) of equal errors
+    rows = np.arange(len(full_steps))
+    return cand[rows, best], level[rows, best] / levels
+
 
 def build_schedule(pattern: SpotPattern, device: ScannerLimits) -> ScanSchedule:
-    """The dwell per spot that realises the pattern's average powers on ``device``; raises
-    ValueError (saying which limit) for a pattern it cannot realise."""
+    """The dwell and amplitude per spot that realise the pattern's average powers on ``device``.
+
+    Every spot first gets the fewest steps it needs at full amplitude (at least
+    ``min_dwell_steps``); the steps left in the cycle are then shared out in proportion to the
+    powers, so that all spots run at about the same amplitude (as high as the cycle allows);
+    finally each amplitude is set to realise the power exactly (in float64 here; the wire
+    carries it as a float32, so the scanner realises it to float32 precision). With
+    ``amplitude_bits``, each spot takes the dwell (up to its share) and amplitude level that
+    come closest, which must be within ``power_tolerance``. Raises ValueError, naming the limit, for a
+    pattern no dwell and amplitude can realise: too many spots, more total power than the peak
+    power over a full cycle, or a spot too weak for the amplitude resolution."""
     if not isinstance(pattern, SpotPattern):
         raise TypeError(f"pattern must be a SpotPattern, got {type(pattern).__name__}")
     if not isinstance(device, ScannerLimits):
         raise TypeError(f"device must be a ScannerLimits, got {type(device).__name__}")
-    if pattern.n_spots > device.max_spots_per_cycle:
-        raise ValueError(f"pattern has {pattern.n_spots} spots; the scanner takes at most "
-                         f"{device.max_spots_per_cycle} per cycle")
-    total = pattern.total_power_uw
-    if total > device.peak_power_uw * (1.0 + 1e-12):  # 1e-12: float sum of exactly-fitting powers
-        raise ValueError(f"pattern needs {total:.3f} uW in total, more than the peak power "
-                         f"{device.peak_power_uw} uW (the spots' shares of the cycle would exceed 1)")
-    steps = np.rint(pattern.power_uw / device.resolution_uw).astype(np.int64)
-    short = steps < device.min_dwell_steps
-    if short.any():
-        raise ValueError(f"spots {np.flatnonzero(short)} ask for {pattern.power_uw[short]} uW, below "
-                         f"the shortest dwell ({device.min_dwell_steps} steps = "
-                         f"{device.min_dwell_steps * device.resolution_uw:.4g} uW)")
-    realised = steps * device.resolution_uw
-    error = np.abs(realised - pattern.power_uw) / pattern.power_uw
-    if (error > device.power_tolerance).any():
+    n, cycle = pattern.n_spots, device.cycle_steps
+    if n > device.max_spots_per_cycle:
+        raise ValueError(f"pattern has {n} spots; the scanner takes at most "
+                         f"{device.max_spots_per_cycle} per cycle (max_spots_per_cycle)")
+    if n * device.min_dwell_steps > cycle:
+        raise ValueError(f"pattern has {n} spots; at min_dwell_steps = {device.min_dwell_steps} a "
+                         f"cycle of {cycle} steps holds at most {device.max_spots}")
+    power = pattern.power_uw
+    total = float(power.sum())
+    if total > device.peak_power_uw * (1.0 + _REL_EPS):
+        raise ValueError(f"pattern needs {total:.4g} uW in total, more than the peak power "
+                         f"peak_power_uw = {device.peak_power_uw} uW that a full cycle at full "
+                         f"amplitude gives")
+    if n == 0:
+        return ScanSchedule(np.zeros(0, np.int64), cycle, device.step_rate_hz, device.peak_power_uw,
+                            np.zeros(0))
+    full_steps = power / device.resolution_uw  # dwell at amplitude 1
+    need = np.maximum(np.ceil(full_steps * (1.0 - _REL_EPS)).astype(np.int64), device.min_dwell_steps)
+    spare = cycle - int(need.sum())
+    if spare < 0:  # each spot's ceiling: the sum of whole steps can exceed the cycle
+        raise ValueError(f"pattern needs {int(need.sum())} whole dwell steps at full amplitude "
+                         f"({n} spots, {total:.4g} uW), more than the {cycle} steps of a cycle "
+                         f"(peak_power_uw = {device.peak_power_uw} uW, min_dwell_steps = "
+                         f"{device.min_dwell_steps})")
+    extra = np.floor(power / total * spare * (1.0 + _REL_EPS)).astype(np.int64)
+    dwell = need + extra  # sum <= cycle: the floors of shares summing to spare (slack < 1 step)
+    amp = np.minimum(full_steps / dwell, 1.0)  # > 1 only by rounding slack
+    if device.amplitude_bits is None:
+        amp = _nearest_amplitude(amp, power, dwell, device)
+    else:
+        dwell, amp = _quantised(full_steps, need, dwell, 2 ** device.amplitude_bits - 1)
+    weak = amp.astype(np.float32) <= 0  # the wire carries a float32
+    if weak.any():
+        k = int(np.flatnonzero(weak)[0])
+        raise ValueError(f"spot {k} asks for {power[k]:.4g} uW, less than the smallest nonzero "
+                         f"amplitude gives over its {dwell[k]} dwell steps (amplitude_bits = "
+                         f"{device.amplitude_bits})")
+    schedule = ScanSchedule(dwell, cycle, device.step_rate_hz, device.peak_power_uw, amp)
+    error = np.abs(schedule.power_uw - power) / power
+    if device.amplitude_bits is not None and (error > device.power_tolerance).any():
         k = int(np.argmax(error))
-        raise ValueError(f"spot {k} asks for {pattern.power_uw[k]:.4g} uW; the nearest realisable "
-                         f"power is {realised[k]:.4g} uW (resolution {device.resolution_uw:.4g} uW), "
+        raise ValueError(f"spot {k} asks for {power[k]:.4g} uW; the nearest realisable power is "
+                         f"{schedule.power_uw[k]:.4g} uW (amplitude_bits = {device.amplitude_bits}), "
                          f"off by more than power_tolerance = {device.power_tolerance}")
-    if steps.sum() > device.cycle_steps:
-        raise ValueError(f"the spots need {int(steps.sum())} dwell steps, more than the "
-                         f"{device.cycle_steps} of one cycle")
-    return ScanSchedule(steps, device.cycle_steps, device.step_rate_hz, device.peak_power_uw)
+    return schedule

@@ -6,22 +6,25 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 import struct
 import threading
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from swarm_rl.rigs.clock import VirtualClock
-from swarm_rl.rigs.drivers import (ACK, HEADER, MAGIC, DeviceTransform, DriverError,
+from swarm_rl.rigs.drivers import (ACK, HEADER, MAGIC, VERSION, DeviceTransform, DriverError,
                                    LateAcknowledgement, LaserDriver, MemoryDriver, MsgType,
                                    ProtocolError, RecordingDriver, ScannerRejected, Status,
-                                   StreamDriver, encode_frame, pack_ack, recv_exact, replay,
-                                   replay_onto)
+                                   StreamDriver, encode_frame, pack_ack, pack_pattern, recv_exact,
+                                   replay, replay_onto, unpack_pattern)
 from swarm_rl.rigs.scanner_stub import ScannerServer
-from swarm_rl.rigs.spots import PowerLimits, ScannerLimits, SpotConfig, SpotPattern, spot_pattern
+from swarm_rl.rigs.spots import (PowerLimits, ScannerLimits, SpotConfig, SpotPattern,
+                                 build_schedule, spot_pattern)
 
 ACK_S = 0.5  # ack deadline in these tests: generous for a loaded 2-core machine, short to fail fast
 
@@ -82,9 +85,11 @@ def test_memory_driver_holds_the_realised_pattern_with_its_time():
     pattern = two_robots()
     driver.send(pattern)
     assert driver.sent_at_s == 3.0 and driver.n_sends == 1
-    np.testing.assert_allclose(driver.last_pattern.power_uw, pattern.power_uw, rtol=1e-12)
+    np.testing.assert_allclose(driver.last_pattern.power_uw, pattern.power_uw, rtol=1e-15)  # float64: an ulp
     np.testing.assert_allclose(driver.spots_dev, MIRROR.um_to_dev(pattern.pos_um))
-    np.testing.assert_array_equal(driver.schedule.dwell_steps, [27, 17, 11])
+    # 2.7, 1.7, 1.1 uW: whole steps at full amplitude (6, 4, 3), the 1987 spare ones shared
+    np.testing.assert_array_equal(driver.schedule.dwell_steps, [6 + 975, 4 + 614, 3 + 397])
+    np.testing.assert_allclose(driver.schedule.amplitude, 5.5 / 1000, rtol=1e-2)  # whole steps
     driver.off()
     assert driver.last_pattern.is_off and driver.schedule is None
     driver.close()
@@ -115,18 +120,23 @@ def test_recorder_replays_every_pattern_with_its_time_bit_for_bit(tmp_path):
     path = tmp_path / "laser.jsonl"
     with RecordingDriver(path, clock) as rec:
         first = rec.send(two_robots())
+        schedules = [rec.schedule]
         clock.advance(0.3)
         second = rec.send(SpotPattern([[1.25, -7.5]], [0.3], [4]))
+        schedules.append(rec.schedule)
         clock.advance(0.3)
         rec.off()
     entries = list(replay(path))
     assert [e.event for e in entries] == ["pattern", "pattern", "off", "close"]
     assert [e.t_s for e in entries[:3]] == [1.0, 1.3, 1.6]
-    for entry, sent in zip(entries, (first, second)):
+    for entry, sent, schedule in zip(entries, (first, second), schedules):
         np.testing.assert_array_equal(entry.pattern.pos_um, sent.pos_um)
         np.testing.assert_array_equal(entry.pattern.power_uw, sent.power_uw)
         np.testing.assert_array_equal(entry.pattern.owner, sent.owner)
-    assert all(e.pattern.is_off for e in entries[2:])
+        np.testing.assert_array_equal(entry.schedule.dwell_steps, schedule.dwell_steps)
+        np.testing.assert_array_equal(entry.schedule.amplitude, schedule.amplitude)
+        assert entry.schedule.peak_power_uw == schedule.peak_power_uw == 1000.0
+    assert all(e.pattern.is_off and e.schedule is None for e in entries[2:])
 
 
 def test_recorder_wraps_another_driver_and_replays_onto_one(tmp_path):
@@ -141,9 +151,15 @@ def test_recorder_wraps_another_driver_and_replays_onto_one(tmp_path):
     target = MemoryDriver(VirtualClock())
     seen = []
     target_send = target.send
-    target.send = lambda p: seen.append(p.n_spots) or target_send(p)
+    target.send = lambda p: seen.append((target_send(p), target.schedule))
     assert replay_onto(path, target, target.clock) == 2
-    assert seen == [3] and target.last_pattern.is_off
+    assert len(seen) == 1 and target.last_pattern.is_off
+    # the replayed pattern is put in force with the recorded dwell and amplitude, bit for bit
+    (recorded,) = [e for e in replay(path) if e.event == "pattern"]
+    replayed, schedule = seen[0]
+    np.testing.assert_array_equal(replayed.power_uw, recorded.pattern.power_uw)
+    np.testing.assert_array_equal(schedule.dwell_steps, recorded.schedule.dwell_steps)
+    np.testing.assert_array_equal(schedule.amplitude, recorded.schedule.amplitude)
 
 
 def test_replay_skips_a_truncated_tail_and_rejects_garbage(tmp_path, caplog):
@@ -162,6 +178,20 @@ def test_replay_skips_a_truncated_tail_and_rejects_garbage(tmp_path, caplog):
     path.write_text('{"format": "x"}\n')
     with pytest.raises(ValueError, match="header"):
         list(replay(path))
+    entry = json.loads(lines[1])
+    entry["schedule"]["amplitude"] = [0.5, 1.5, 0.5]  # above full amplitude
+    path.write_text("\n".join([lines[0], json.dumps(entry), ""]))
+    with pytest.raises(ValueError, match=r":2: malformed.*\(0, 1\]"):
+        list(replay(path))
+
+
+def test_replay_reads_a_version_1_log_without_schedules(tmp_path):
+    path = tmp_path / "v1.jsonl"
+    path.write_text('{"format": "swarm_rl.laser_log", "version": 1}\n'
+                    '{"t_s": 0.5, "event": "pattern", "pos_um": [[1.0, 2.0]], "power_uw": [2.7], '
+                    '"owner": [0]}\n')
+    (entry,) = replay(path)
+    assert entry.pattern.power_uw.tolist() == [2.7] and entry.schedule is None
 
 
 # ---------------------------------------------------------------------------------- stream
@@ -184,6 +214,8 @@ def test_stream_round_trip_puts_the_pattern_on_the_scanner(scanner):
     np.testing.assert_array_equal(scanner.spots["x"], xy_dev[:, 0])
     np.testing.assert_array_equal(scanner.spots["y"], xy_dev[:, 1])
     np.testing.assert_array_equal(scanner.spots["dwell"], driver.schedule.dwell_steps)
+    np.testing.assert_array_equal(scanner.spots["a"], driver.schedule.amplitude.astype(np.float32))
+    assert 0 < scanner.spots["a"].min() and scanner.spots["a"].max() <= 1
     np.testing.assert_array_equal(scanner.spots["o"], pattern.owner)
     driver.off()
     assert not scanner.laser_on and driver.last_pattern.is_off
@@ -194,6 +226,40 @@ def test_stream_round_trip_puts_the_pattern_on_the_scanner(scanner):
     assert names == ["HELLO", "PATTERN", "OFF", "PATTERN", "OFF", "BYE"]
     assert [e[1] for e in scanner.events if e[2] == "OK"] == [0, 1, 2, 3, 4, 5]
     assert not scanner.laser_on
+
+
+def test_stream_carries_the_papers_200_robots_with_their_amplitudes(scanner):
+    rng = np.random.default_rng(3)
+    poses = np.column_stack([rng.uniform(0, 600, 200), rng.uniform(0, 700, 200),
+                             rng.uniform(-3, 3, 200)])
+    pattern = spot_pattern(poses, rng.integers(0, 4, 200), np.ones(200, bool), SpotConfig())
+    driver = connect(scanner)
+    realised = driver.send(pattern)
+    np.testing.assert_allclose(realised.power_uw, pattern.power_uw, rtol=1e-15)  # float64: an ulp
+    assert len(scanner.spots) == pattern.n_spots > 250
+    shown = (1000.0 * scanner.spots["a"].astype(np.float64) * scanner.spots["dwell"] / 2000)
+    np.testing.assert_allclose(shown, pattern.power_uw, rtol=2.0 ** -24 + 1e-15)  # f32 amplitude
+    assert scanner.spots["dwell"].sum() <= 2000
+    driver.close()
+
+
+def test_unpack_pattern_names_a_bad_amplitude():
+    good = pack_pattern(0.0, build_schedule(SpotPattern([[0.0, 0.0]], [2.7], [0]), ScannerLimits()),
+                        np.zeros((1, 2)), SpotPattern([[0.0, 0.0]], [2.7], [0]))
+    bad = bytearray(good)
+    bad[32 + 12:32 + 16] = struct.pack("<f", 1.5)
+    with pytest.raises(ProtocolError, match=r"spot 0 has amplitude 1\.5; it must be finite and in \(0, 1\]"):
+        unpack_pattern(bytes(bad))
+    assert unpack_pattern(good)[4]["a"][0] == np.float32(0.0027)
+
+
+def test_driver_warns_when_the_total_clamp_is_above_the_peak_power(caplog):
+    with caplog.at_level(logging.WARNING, logger="swarm_rl.rigs.drivers"):
+        MemoryDriver(VirtualClock())  # defaults: 600 uW clamp, 1000 uW peak
+    assert "exceeds the scanner's peak power" not in caplog.text
+    with caplog.at_level(logging.WARNING, logger="swarm_rl.rigs.drivers"):
+        MemoryDriver(VirtualClock(), device=ScannerLimits(peak_power_uw=200.0))
+    assert "exceeds the scanner's peak power" in caplog.text
 
 
 def test_stream_late_acknowledgement_raises_and_the_beam_goes_off(caplog):
@@ -251,11 +317,51 @@ def test_stream_refuses_a_remote_host_unless_allowed():
         ScannerServer(host="0.0.0.0")
 
 
+PROTOCOL_DOC = Path(__file__).resolve().parents[2] / "docs" / "rig_protocol.md"
+
+
+def documented_frames() -> list[bytes]:
+    """The byte dumps of docs/rig_protocol.md's "A session, byte by byte", in order: each code
+    block's lines start with hex byte pairs, then a comment."""
+    section = PROTOCOL_DOC.read_text(encoding="utf-8").split("## A session, byte by byte")[1]
+    frames = []
+    for block in section.split("```")[1::2]:
+        data = bytearray()
+        for line in block.strip().splitlines():
+            for token in line.split():
+                if not re.fullmatch(r"[0-9A-F]{2}", token):
+                    break
+                data.append(int(token, 16))
+        frames.append(bytes(data))
+    return frames
+
+
+HELLO_DOC, PATTERN_DOC = documented_frames()
+
+
 def test_hello_frame_matches_the_documented_bytes():
-    doc = ("53 52 4C 53 01 01 00 00 00 00 00 00 0B 00 00 00 00 00 00 00 00 00 F0 3F 6C 61 62 "
-           "87 9E 8D 6F")  # docs/rig_protocol.md, "A session, byte by byte"
-    assert encode_frame(MsgType.HELLO, 0, struct.pack("<d", 1.0) + b"lab") == bytes.fromhex(doc)
+    assert VERSION == 2
+    assert HELLO_DOC[4] == VERSION and len(HELLO_DOC) == 31
+    assert encode_frame(MsgType.HELLO, 0, struct.pack("<d", 1.0) + b"lab") == HELLO_DOC
     assert zlib.crc32(b"123456789") == 0xCBF43926  # the documented check value
+
+
+def test_pattern_frame_matches_the_documented_bytes_and_round_trips():
+    pattern = SpotPattern([[0.5, 0.25]], [2.7], [0])  # device transform: identity
+    schedule = build_schedule(pattern, ScannerLimits())
+    assert schedule.dwell_steps.tolist() == [2000]
+    assert schedule.amplitude[0] == pytest.approx(0.0027, rel=1e-15)  # float64 rounding
+    realised = pattern.with_powers(schedule.power_uw)
+    payload = pack_pattern(1.0, schedule, realised.pos_um, realised)
+    assert len(PATTERN_DOC) == 16 + 32 + 24 + 4
+    assert encode_frame(MsgType.PATTERN, 1, payload) == PATTERN_DOC
+    t_s, cycle, rate, peak, spots = unpack_pattern(payload)
+    assert (t_s, cycle, rate, peak) == (1.0, 2000, 100e3, 1000.0)
+    assert spots["dwell"].tolist() == [2000] and spots["a"][0] == np.float32(0.0027)
+    assert spots["p"][0] == np.float32(2.7) and spots["o"].tolist() == [0]
+    # what the scanner shows is what the driver reports as realised, to float32 precision
+    assert peak * float(spots["a"][0]) * 2000 / cycle == pytest.approx(realised.power_uw[0],
+                                                                       rel=2.0 ** -24)
 
 
 # ---------------------------------------------------------------------------------- bad scanner
@@ -309,10 +415,10 @@ def corrupt(frame, offset, value):
 
 BAD_REPLIES = {
     "bad magic": (lambda s: corrupt(ack(s), 0, ord("X")), ProtocolError, "magic"),
-    "bad version": (lambda s: encode_frame(MsgType.ACK, 1, pack_ack(s, 0, True, 3), version=2),
-                    ProtocolError, "version 2"),
+    "bad version": (lambda s: encode_frame(MsgType.ACK, 1, pack_ack(s, 0, True, 3), version=1),
+                    ProtocolError, "version 1"),  # the previous version: no amplitudes
     "bad checksum": (lambda s: corrupt(ack(s), 20, 0xFF), ProtocolError, "checksum"),
-    "oversized": (lambda s: HEADER.pack(MAGIC, 1, MsgType.ACK, 0, 1, 1 << 20), ProtocolError,
+    "oversized": (lambda s: HEADER.pack(MAGIC, VERSION, MsgType.ACK, 0, 1, 1 << 20), ProtocolError,
                   "exceeds the limit"),
     "wrong type": (lambda s: ack(s, msg_type=MsgType.PATTERN), ProtocolError, "expected an ACK"),
     "out of order scanner seq": (lambda s: ack(s, peer_seq=7), ProtocolError, "scanner sequence 7"),
@@ -373,9 +479,14 @@ class RawClient:
             return True
 
 
-def pattern_payload(n=1, dwell=27, x=0.5):
-    head = struct.pack("<dIIdd", 1.0, 2000, n, 100e3, 200.0)
-    return head + b"".join(struct.pack("<ffIfi", x, 0.25, dwell, 2.7, i) for i in range(n))
+def pattern_payload(n=1, dwell=2000, x=0.5, amplitude=0.0027):
+    head = struct.pack("<dIIdd", 1.0, 2000, n, 100e3, 1000.0)
+    return head + b"".join(struct.pack("<ffIffi", x, 0.25, dwell, amplitude, 2.7, i)
+                           for i in range(n))
+
+
+def test_pattern_payload_here_is_the_documented_layout():
+    assert pattern_payload() == PATTERN_DOC[16:-4]
 
 
 BAD_MESSAGES = {
@@ -383,9 +494,11 @@ BAD_MESSAGES = {
                   Status.BAD_FRAME),
     "bad version": (lambda c: c.raw(encode_frame(MsgType.OFF, c.seq, b"\0" * 8, version=9)),
                     Status.BAD_VERSION),
+    "version 1 pattern": (lambda c: c.raw(encode_frame(MsgType.PATTERN, c.seq, pattern_payload(),
+                                                       version=1)), Status.BAD_VERSION),
     "bad checksum": (lambda c: c.raw(corrupt(encode_frame(MsgType.OFF, c.seq, b"\0" * 8), 18, 1)),
                      Status.BAD_CHECKSUM),
-    "oversized": (lambda c: c.raw(HEADER.pack(MAGIC, 1, MsgType.PATTERN, 0, c.seq, 1 << 24)),
+    "oversized": (lambda c: c.raw(HEADER.pack(MAGIC, VERSION, MsgType.PATTERN, 0, c.seq, 1 << 24)),
                   Status.TOO_LARGE),
     "out of order": (lambda c: c.request(MsgType.OFF, b"\0" * 8, seq=c.seq + 1), Status.BAD_SEQUENCE),
     "replayed": (lambda c: c.request(MsgType.OFF, b"\0" * 8, seq=c.seq - 1), Status.BAD_SEQUENCE),
@@ -396,6 +509,18 @@ BAD_MESSAGES = {
                              Status.BAD_PAYLOAD),
     "nan position": (lambda c: c.request(MsgType.PATTERN, pattern_payload(x=float("nan"))),
                      Status.BAD_PAYLOAD),
+    "nan amplitude": (lambda c: c.request(MsgType.PATTERN, pattern_payload(amplitude=float("nan"))),
+                      Status.BAD_PAYLOAD),
+    "inf amplitude": (lambda c: c.request(MsgType.PATTERN, pattern_payload(amplitude=float("inf"))),
+                      Status.BAD_PAYLOAD),
+    "zero amplitude": (lambda c: c.request(MsgType.PATTERN, pattern_payload(amplitude=0.0)),
+                       Status.BAD_PAYLOAD),
+    "negative amplitude": (lambda c: c.request(MsgType.PATTERN, pattern_payload(amplitude=-0.5)),
+                           Status.BAD_PAYLOAD),
+    "amplitude above 1": (lambda c: c.request(MsgType.PATTERN, pattern_payload(amplitude=1.0001)),
+                          Status.BAD_PAYLOAD),
+    "v1 spot records": (lambda c: c.request(MsgType.PATTERN, pattern_payload()[:-4]),
+                        Status.BAD_PAYLOAD),  # 20-byte records of version 1: size mismatch
     "out of range": (lambda c: c.request(MsgType.PATTERN, pattern_payload(x=500.0)),
                      Status.OUT_OF_RANGE),
     "second hello": (lambda c: c.request(MsgType.HELLO, struct.pack("<d", 1.0)), Status.BAD_PAYLOAD),

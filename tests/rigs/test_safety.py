@@ -100,11 +100,15 @@ def test_path_5_late_acknowledgement_switches_off():
         driver.close()
 
 
-def test_path_6_unrealisable_pattern_switches_off():
+@pytest.mark.parametrize("device, match", [
+    (ScannerLimits(max_spots_per_cycle=2), "at most 2"),  # too many spots
+    (ScannerLimits(peak_power_uw=5.0), "5.5 uW in total, more than the peak power"),  # 2.7+2.8
+])
+def test_path_6_unrealisable_pattern_switches_off(device, match):
     clock = VirtualClock()
-    driver = MemoryDriver(clock, device=ScannerLimits(max_spots_per_cycle=2))
+    driver = MemoryDriver(clock, device=device)
     lock = Interlock(driver, clock, InterlockConfig(tracking_period_s=PERIOD))
-    with pytest.raises(ValueError, match="at most 2"):
+    with pytest.raises(ValueError, match=match):
         with lock:
             lock.send(SpotPattern([[0.0, 0.0]], [2.7], [0]))
             assert not driver.last_pattern.is_off

@@ -1,5 +1,6 @@
 """Spot patterns per action (geometry on a pose off every symmetry axis, both turn senses, both
-cap conventions), the safety clamp and the scan schedule's realisable and refused patterns."""
+cap conventions), the safety clamp and the scan schedule (dwell and amplitude per spot): the
+paper's 200-robot swarms realised with the defaults, and the patterns beyond the device refused."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from swarm_rl.rigs.spots import (PowerLimits, ScannerLimits, SpotConfig, SpotPattern,
+from swarm_rl.rigs.spots import (PowerLimits, ScannerLimits, ScanSchedule, SpotConfig, SpotPattern,
                                  build_schedule, clamp_powers, spot_pattern)
 
 THETA = 0.3  # a heading on no symmetry axis: a swapped sign or axis moves the spot elsewhere
@@ -136,40 +137,155 @@ def test_schedule_realises_the_paper_powers_exactly():
     p = spot_pattern(poses, np.array([0, 1, 3]), np.ones(3, bool), SpotConfig())
     s = build_schedule(p, ScannerLimits())
     assert s.cycle_steps == 2000  # 20 ms at 100 kHz
-    np.testing.assert_array_equal(s.dwell_steps, [3, 27, 17, 11])  # 0.1 uW per step at 200 uW peak
-    np.testing.assert_allclose(s.power_uw, p.power_uw, rtol=1e-12)  # float rounding only
-    np.testing.assert_allclose(s.dwell_s, [30e-6, 270e-6, 170e-6, 110e-6])
-    assert s.duty == pytest.approx(58 / 2000)
+    # the whole steps each needs at full amplitude (0.5 uW a step at 1000 uW peak: 0.6, 5.4, 3.4,
+    # 2.2 rounded up), then the 1986 spare steps shared in proportion to 0.3 : 2.7 : 1.7 : 1.1
+    np.testing.assert_array_equal(s.dwell_steps, [1 + 102, 6 + 924, 4 + 582, 3 + 376])
+    np.testing.assert_allclose(s.power_uw, p.power_uw, rtol=1e-15)  # float64: an ulp at most
+    np.testing.assert_allclose(s.amplitude, 5.8 / 1000, rtol=1e-2)  # equal but for whole steps
+    assert_wire_precision(s, p)
+    np.testing.assert_allclose(s.dwell_s, s.dwell_steps * 10e-6)
+    assert s.duty == pytest.approx(1998 / 2000)
+    assert s.power_fraction == pytest.approx(5.8 / 1000)
 
 
-def test_average_power_is_peak_times_share_of_cycle():
-    device = ScannerLimits(peak_power_uw=50.0, cycle_s=0.01)  # 1000 steps, 0.05 uW per step
+def assert_wire_precision(schedule, pattern):
+    """The float32 amplitude the wire carries realises every power to float32 precision."""
+    a32 = schedule.amplitude.astype(np.float32).astype(np.float64)
+    on_wire = schedule.peak_power_uw * a32 * schedule.dwell_steps / schedule.cycle_steps
+    np.testing.assert_allclose(on_wire, pattern.power_uw, rtol=2.0 ** -24 + 1e-15)  # f32 rounding
+    assert (a32 > 0).all() and (a32 <= 1).all()
+
+
+def test_average_power_is_peak_times_amplitude_times_share_of_cycle():
+    device = ScannerLimits(peak_power_uw=50.0, cycle_s=0.01)  # 1000 steps
     s = build_schedule(SpotPattern(np.zeros((1, 2)), [2.7], [0]), device)
-    assert s.dwell_steps[0] == 54
-    assert s.power_uw[0] == pytest.approx(50.0 * 54 / 1000)
+    assert s.dwell_steps[0] == 1000  # a lone spot holds the beam the whole cycle
+    assert s.amplitude[0] == pytest.approx(2.7 / 50.0, rel=1e-15)  # float64 rounding
+    assert s.power_uw[0] == 50.0 * s.amplitude[0] * 1000 / 1000 == pytest.approx(2.7, rel=1e-15)
+
+
+def paper_swarm(actions, n=200, seed=0):
+    """n robots spread over the 600 x 700 um field of view, with the given actions (n,)."""
+    rng = np.random.default_rng(seed)
+    poses = np.column_stack([rng.uniform(0, 600, n), rng.uniform(0, 700, n), rng.uniform(-3, 3, n)])
+    return spot_pattern(poses, np.asarray(actions), np.ones(n, bool), SpotConfig())
+
+
+SWARMS = {
+    "all forward": np.ones(200, np.int64),  # 200 spots, 540 uW
+    "all stationary": np.zeros(200, np.int64),  # 200 spots, 60 uW
+    "mixed with turns": np.random.default_rng(1).integers(0, 4, 200),  # ~300 spots
+    "all turning": np.tile([2, 3], 100),  # 400 spots, 560 uW: the most the paper's powers need
+}
+
+
+@pytest.mark.parametrize("name", sorted(SWARMS))
+def test_the_papers_200_robots_are_realised_with_the_defaults(name):
+    p = paper_swarm(SWARMS[name])
+    device = ScannerLimits()
+    clamped, changed = clamp_powers(p, PowerLimits())
+    assert not changed  # the default safety limits let the paper's swarm through
+    s = build_schedule(p, device)
+    np.testing.assert_allclose(s.power_uw, p.power_uw, rtol=1e-15)  # float64: an ulp at most
+    assert_wire_precision(s, p)
+    assert s.dwell_steps.sum() <= s.cycle_steps and (s.dwell_steps >= 1).all()
+    assert (s.amplitude > 0).all() and (s.amplitude <= 1).all()
+    # the spare steps went to the spots: the beam is blanked for less than one step per spot
+    assert s.cycle_steps - s.dwell_steps.sum() < p.n_spots
+    np.testing.assert_allclose(p.robot_power_uw(200), SpotConfig().table()[1].sum(1)[SWARMS[name]],
+                               rtol=1e-12)  # spot sums per robot: float rounding
+
+
+def test_the_old_single_power_limit_is_gone():
+    # 90 robots of a multi-rod demo (forward and turns, 250.5 uW) under the old 200 uW peak
+    # power were refused; with amplitude control they fit a 300 uW peak power
+    actions = np.array([1] * 45 + [2] * 45)
+    p = paper_swarm(actions, n=90)
+    assert p.total_power_uw == pytest.approx(45 * 2.7 + 45 * 2.8)
+    s = build_schedule(p, ScannerLimits(peak_power_uw=300.0))
+    np.testing.assert_allclose(s.power_uw, p.power_uw, rtol=1e-15)  # float64: an ulp at most
+
+
+def test_a_full_cycle_at_full_amplitude_is_the_ceiling():
+    device = ScannerLimits(peak_power_uw=10.0, cycle_s=0.001)  # 100 steps, 0.1 uW each at amplitude 1
+    exact = SpotPattern(np.zeros((4, 2)), [2.5, 2.5, 2.5, 2.5], np.arange(4))  # 10 uW: all of it
+    s = build_schedule(exact, device)
+    np.testing.assert_array_equal(s.dwell_steps, [25, 25, 25, 25])
+    np.testing.assert_array_equal(s.amplitude, 1.0)
+    with pytest.raises(ValueError, match=r"10\.4 uW in total.*peak_power_uw = 10\.0"):
+        build_schedule(exact.with_powers([2.6, 2.6, 2.6, 2.6]), device)
+    # under the peak power in total, but whole steps at amplitude 1 do not fit: 34 + 34 + 33 > 100
+    with pytest.raises(ValueError, match="101 whole dwell steps.*100 steps of a cycle"):
+        build_schedule(SpotPattern(np.zeros((3, 2)), [3.34, 3.34, 3.3], np.arange(3)), device)
 
 
 def test_schedule_refuses_what_the_device_cannot_do():
     many = SpotPattern(np.zeros((5, 2)), np.full(5, 1.0), np.arange(5))
-    with pytest.raises(ValueError, match="at most 4"):
+    with pytest.raises(ValueError, match="at most 4 per cycle"):
         build_schedule(many, ScannerLimits(max_spots_per_cycle=4))
-    with pytest.raises(ValueError, match="peak power"):
+    with pytest.raises(ValueError, match="peak_power_uw = 4.0"):
         build_schedule(many, ScannerLimits(peak_power_uw=4.0))
-    with pytest.raises(ValueError, match="shortest dwell"):
-        build_schedule(SpotPattern(np.zeros((1, 2)), [0.04], [0]), ScannerLimits())
-    with pytest.raises(ValueError, match="power_tolerance"):  # 0.3 uW at 0.25 uW resolution
-        build_schedule(SpotPattern(np.zeros((1, 2)), [0.3], [0]), ScannerLimits(peak_power_uw=500.0))
-    with pytest.raises(ValueError, match="shortest dwell"):
-        build_schedule(SpotPattern(np.zeros((1, 2)), [0.2], [0]), ScannerLimits(min_dwell_steps=3))
+    with pytest.raises(ValueError, match="min_dwell_steps = 500 .* holds at most 4"):
+        build_schedule(many, ScannerLimits(min_dwell_steps=500))  # 2000 steps
+    # beyond the defaults: 201 robots of 2.7 uW exceed nothing, 371 exceed the 1000 uW peak power
+    build_schedule(paper_swarm(np.ones(201, np.int64), n=201), ScannerLimits())
+    with pytest.raises(ValueError, match="1002 uW in total, more than the peak power"):
+        build_schedule(paper_swarm(np.ones(371, np.int64), n=371), ScannerLimits())
+    with pytest.raises(ValueError, match="at most 1024 per cycle"):
+        build_schedule(SpotPattern(np.zeros((1025, 2)), np.full(1025, 0.3), np.arange(1025)),
+                       ScannerLimits())
+
+
+def test_amplitude_bits_quantise_within_the_tolerance():
+    device = ScannerLimits(amplitude_bits=14)
+    lone = SpotPattern(np.zeros((1, 2)), [0.3], [0])  # amplitude 3e-4 over the whole cycle
+    s = build_schedule(lone, device)
+    level = s.amplitude[0] * (2 ** 14 - 1)
+    assert level == pytest.approx(round(level), abs=1e-9)  # a whole level
+    assert s.power_uw[0] == pytest.approx(0.3, rel=1e-4)  # the dwell picked to fit the level
+    coarse = build_schedule(lone, ScannerLimits(amplitude_bits=8))
+    # 0.3 uW = 1000 uW x (1 / 255) x 153 / 2000: one level, a shorter dwell
+    assert coarse.dwell_steps[0] == 153 and coarse.amplitude[0] == 1 / 255
+    assert coarse.power_uw[0] == pytest.approx(0.3, rel=1e-12)  # float rounding
+    with pytest.raises(ValueError, match="power_tolerance"):  # on/off only: 0.5 uW steps
+        build_schedule(lone, ScannerLimits(amplitude_bits=1))
+    with pytest.raises(ValueError, match="smallest nonzero amplitude"):  # < 1/2 level x 1 step
+        build_schedule(SpotPattern(np.zeros((1, 2)), [0.0009], [0]), ScannerLimits(amplitude_bits=8))
+    swarm = paper_swarm(SWARMS["mixed with turns"])
+    fine = build_schedule(swarm, device)  # amplitudes ~0.5: levels of 1/16383 barely matter
+    assert fine.dwell_steps.sum() <= fine.cycle_steps
+    np.testing.assert_allclose(fine.power_uw, swarm.power_uw, rtol=1e-4)  # ~half a level at ~0.5
+
+
+def test_realised_powers_give_the_same_schedule_again():
+    # a replayed log or a re-sent realised pattern must not move a dwell step
+    device = ScannerLimits()
+    for name in sorted(SWARMS):
+        p = paper_swarm(SWARMS[name])
+        s = build_schedule(p, device)
+        again = build_schedule(p.with_powers(s.power_uw), device)
+        np.testing.assert_array_equal(again.dwell_steps, s.dwell_steps)
+        np.testing.assert_array_equal(again.amplitude, s.amplitude)
 
 
 def test_schedule_of_nothing_is_all_blank():
     s = build_schedule(SpotPattern.empty(), ScannerLimits())
-    assert s.duty == 0.0 and s.dwell_steps.shape == (0,)
+    assert s.duty == 0.0 and s.dwell_steps.shape == (0,) and s.amplitude.shape == (0,)
+
+
+def test_schedule_arrays_are_validated():
+    with pytest.raises(ValueError, match=r"in \(0, 1\]"):
+        ScanSchedule(np.array([10]), 2000, 1e5, 1000.0, np.array([1.5]))
+    with pytest.raises(ValueError, match="two"):
+        ScanSchedule(np.array([10, 10]), 2000, 1e5, 1000.0, np.array([0.5]))
+    legacy = ScanSchedule(np.array([27]), 2000, 1e5, 200.0)  # no amplitude: full amplitude
+    assert legacy.power_uw[0] == pytest.approx(2.7)
 
 
 @pytest.mark.parametrize("kwargs", [dict(step_rate_hz=0.0), dict(min_dwell_steps=0),
-                                    dict(max_spots_per_cycle=2.5), dict(cycle_s=1e-6)])
+                                    dict(max_spots_per_cycle=2.5), dict(cycle_s=1e-6),
+                                    dict(amplitude_bits=0), dict(amplitude_bits=14.0),
+                                    dict(peak_power_uw=math.inf)])
 def test_scanner_limits_are_validated(kwargs):
     with pytest.raises(ValueError):
         ScannerLimits(**kwargs)
