@@ -39,14 +39,21 @@ class ScannerServer:
     error status and closes the connection; a closed connection and a missed keepalive also
     switch the beam off. Stops by itself after ``lifetime_s`` of real time or on ``close()``.
     ``withhold_acks_after`` (tests): stop acknowledging after that many acks, like a hung
-    controller."""
+    controller. ``peak_power_uw`` (None: not checked) is the scanner's own measured peak power;
+    a PATTERN computed for another (beyond ``peak_power_rtol``) is refused with OUT_OF_RANGE."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, bounds_dev=None,
                  max_spots: int = 1024, max_payload: int = 65536, lifetime_s: float = 30.0,
                  poll_s: float = 0.01, frame_timeout_s: float = 1.0,
                  withhold_acks_after: int | None = None, allow_remote: bool = False,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, peak_power_uw: float | None = None,
+                 peak_power_rtol: float = 0.01) -> None:
         check_host(host, allow_remote)
+        for key, value in (("peak_power_uw", peak_power_uw), ("peak_power_rtol", peak_power_rtol)):
+            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)
+                                          and value > 0):
+                raise ValueError(f"ScannerServer.{key} must be a finite number > 0, got {value!r}")
+        self.peak_power_uw, self.peak_power_rtol = peak_power_uw, float(peak_power_rtol)
         self.bounds_dev = None if bounds_dev is None else np.asarray(bounds_dev, dtype=np.float64)
         self.max_spots, self.max_payload = int(max_spots), int(max_payload)
         self.lifetime_s, self.poll_s, self.frame_timeout_s = lifetime_s, poll_s, frame_timeout_s
@@ -199,9 +206,13 @@ class ScannerServer:
             raise _Reject(Status.NOT_READY, seq, "HELLO must come first")
         if msg_type == MsgType.PATTERN:
             try:
-                _, _, _, _, spots = unpack_pattern(payload)
+                _, _, _, peak, spots = unpack_pattern(payload)
             except ProtocolError as err:
                 raise _Reject(Status.BAD_PAYLOAD, seq, str(err)) from None
+            if (self.peak_power_uw is not None
+                    and abs(peak - self.peak_power_uw) > self.peak_power_rtol * self.peak_power_uw):
+                raise _Reject(Status.OUT_OF_RANGE, seq, f"pattern computed for a peak power of "
+                              f"{peak} uW; this laser gives {self.peak_power_uw} uW")
             self._check_range(spots, seq)
             with self._lock:
                 self.spots, self.laser_on = spots.copy(), len(spots) > 0

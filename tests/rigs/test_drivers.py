@@ -310,6 +310,22 @@ def test_stream_scanner_rejection_is_an_error(scanner):
     assert driver.last_pattern.is_off and not scanner.laser_on
 
 
+def test_scanner_refuses_a_pattern_computed_for_another_peak_power():
+    with ScannerServer(lifetime_s=20.0, peak_power_uw=1005.0) as server:  # within 1 %: accepted
+        driver = connect(server)
+        driver.send(two_robots())
+        assert server.laser_on
+        driver.close()
+    with ScannerServer(lifetime_s=20.0, peak_power_uw=2000.0) as server:  # twice the driver's
+        driver = connect(server)
+        with pytest.raises(ScannerRejected, match="OUT_OF_RANGE.*peak power of 1000.0 uW"):
+            driver.send(two_robots())
+        assert driver.last_pattern.is_off and not server.laser_on
+        driver.close()
+    with pytest.raises(ValueError, match="peak_power_uw"):
+        ScannerServer(peak_power_uw=-1.0)
+
+
 def test_stream_refuses_a_remote_host_unless_allowed():
     with pytest.raises(ValueError, match="loopback"):
         StreamDriver(VirtualClock(), 9, host="192.0.2.1")
