@@ -431,13 +431,25 @@ def replay(path) -> Iterator[RecordedPattern]:
 
 def replay_onto(path, driver: LaserDriver, clock: Clock) -> int:
     """Send a recorded session again, entry by entry at its recorded times (``clock.sleep_until``);
-    the driver is switched off at the end and on any error. Returns the number of entries sent."""
+    the driver is switched off at the end and on any error. Returns the number of entries sent.
+    Where the log has the recorded schedules and the driver keeps one, a replayed pattern whose
+    dwell steps or amplitudes differ from the recorded ones (a driver with other
+    ``ScannerLimits``) is logged as a warning, once per session."""
     count = 0
+    warned = False
     try:
         for entry in replay(path):
             clock.sleep_until(entry.t_s)
             if entry.event == "pattern":
                 driver.send(entry.pattern)
+                now = getattr(driver, "schedule", None)
+                if (not warned and entry.schedule is not None and now is not None
+                        and not (np.array_equal(now.dwell_steps, entry.schedule.dwell_steps)
+                                 and np.array_equal(now.amplitude, entry.schedule.amplitude))):
+                    log.warning("%s: the replayed schedule differs from the recorded one (from "
+                                "%.6g s on; the driver's ScannerLimits differ from the recording's?)",
+                                path, entry.t_s)
+                    warned = True
             else:
                 driver.off()
             count += 1

@@ -162,6 +162,20 @@ def test_recorder_wraps_another_driver_and_replays_onto_one(tmp_path):
     np.testing.assert_array_equal(schedule.amplitude, recorded.schedule.amplitude)
 
 
+
+def test_replay_onto_another_scanner_warns_that_the_schedule_differs(tmp_path, caplog):
+    path = tmp_path / "laser.jsonl"
+    with RecordingDriver(path, VirtualClock()) as rec:
+        rec.send(two_robots())
+    with caplog.at_level(logging.WARNING, logger="swarm_rl.rigs.drivers"):
+        replay_onto(path, MemoryDriver(VirtualClock()), VirtualClock())
+    assert "differs" not in caplog.text  # same ScannerLimits: the same schedule
+    other = MemoryDriver(VirtualClock(), device=ScannerLimits(peak_power_uw=800.0))
+    with caplog.at_level(logging.WARNING, logger="swarm_rl.rigs.drivers"):
+        assert replay_onto(path, other, other.clock) == 2
+    assert "replayed schedule differs" in caplog.text
+
+
 def test_replay_skips_a_truncated_tail_and_rejects_garbage(tmp_path, caplog):
     path = tmp_path / "laser.jsonl"
     with RecordingDriver(path, VirtualClock()) as rec:
