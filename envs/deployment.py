@@ -15,13 +15,27 @@ import numpy as np
 from swarm_rl.envs.physics import PhysicsParams, step
 from swarm_rl.envs.sensing import observe
 from swarm_rl.envs.tasks import MultiRodConfig, make_task
-from swarm_rl.multirod import DemoState
 
-__all__ = ["SimBackend", "ConeObserver", "LAB_ACTION_S"]
+__all__ = ["SimBackend", "SimState", "ConeObserver", "LAB_ACTION_S"]
 
 LAB_ACTION_S = 10.0
 """Duration of one action on the rig, s (the experiment preset's action; the reference preset's
 0.9 time units stand for it, MODEL.md §0)."""
+
+
+@dataclass(frozen=True)
+class SimState:
+    """What :class:`SimBackend` reports after a reset or an action: the fields of
+    ``swarm_rl.multirod.DemoState`` (the simulated world does not import the core's demo module)."""
+
+    robots: np.ndarray
+    """(N, 3) float64: x_um, y_um, theta_rad (CCW from +x)."""
+    rods: np.ndarray
+    """(R, 3) float64: centre X_um, Y_um and axis angle phi_rad."""
+    present: np.ndarray
+    """(N,) bool: robots in the world."""
+    time_s: float
+    """Lab time since the start, s (one action is ``seconds_per_action``)."""
 
 
 @dataclass(frozen=True)
@@ -78,11 +92,11 @@ class SimBackend:
         self._state = None
         self._actions = 0
 
-    def _wrap(self, robots, rods, present) -> DemoState:
-        return DemoState(robots=robots, rods=rods, present=present,
+    def _wrap(self, robots, rods, present) -> SimState:
+        return SimState(robots=robots, rods=rods, present=present,
                          time_s=self._actions * self.seconds_per_action)
 
-    def reset(self) -> DemoState:
+    def reset(self) -> SimState:
         """Start layout: robots (N, 3), rods (R, 3) of the multi_rod task, all present."""
         self._rng = np.random.default_rng(self.seed)
         start = self.task.start(self._rng)
@@ -91,7 +105,7 @@ class SimBackend:
                                  np.ones(len(start.robots), dtype=bool))
         return self._state
 
-    def step(self, actions) -> DemoState:
+    def step(self, actions) -> SimState:
         """One action (``params.n_substeps`` substeps) of every robot: actions (N,) ints 0..3."""
         if self._state is None:
             raise RuntimeError("SimBackend.step called before reset()")

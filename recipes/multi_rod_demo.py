@@ -96,11 +96,11 @@ def make_backend(cfg: MultiRodDemoConfig, trained: dict):
     import dataclasses
 
     from swarm_rl.envs.physics import PhysicsParams
-    from swarm_rl.envs.tasks import DEFAULT_FR_ROD
+    from swarm_rl.envs.tasks import task_class
 
     fields = {f.name for f in dataclasses.fields(PhysicsParams)} - {"name"}
     overrides = {k: v for k, v in trained.items() if k in fields}
-    overrides.setdefault("fr_rod", DEFAULT_FR_ROD["multi_rod"])
+    overrides.setdefault("fr_rod", task_class("multi_rod").physics_defaults["fr_rod"])
     sizes = cfg.team_sizes or (cfg.robots_per_rod,) * len(cfg.directions)
     if cfg.backend == "sim":
         from swarm_rl.envs.deployment import SimBackend

@@ -234,8 +234,9 @@ class DemoState:
 class DemoBackend(Protocol):
     """A world the demo acts on: the simulator, the rig emulator or the rig itself.
 
-    ``step`` applies one action id per robot (0 stay, 1 forward, 2 left, 3 right) for one action
-    period. ``close`` must leave the hardware safe (laser off) and is called on every exit path,
+    ``reset`` and ``step`` return a :class:`DemoState` or any object with its four fields (the
+    simulator's ``swarm_rl.envs.deployment.SimState``). ``step`` applies one action id per robot
+    (0 stay, 1 forward, 2 left, 3 right) for one action period. ``close`` must leave the hardware safe (laser off) and is called on every exit path,
     Ctrl-C and errors included.
     """
 
