@@ -196,14 +196,22 @@ def test_the_papers_200_robots_are_realised_with_the_defaults(name):
                                rtol=1e-12)  # spot sums per robot: float rounding
 
 
-def test_the_old_single_power_limit_is_gone():
-    # 90 robots of a multi-rod demo (forward and turns, 250.5 uW) under the old 200 uW peak
-    # power were refused; with amplitude control they fit a 300 uW peak power
+def test_a_90_robot_multi_rod_demo_fits_and_the_peak_power_is_the_only_ceiling():
+    # 90 robots (forward and turns, 247.5 uW) exceed the old default peak power of 200 uW, and a
+    # higher peak power made dwell-only steps too coarse for 0.3 uW (0.5 uW a step at 1000 uW);
+    # with amplitude control they are realised exactly at 300 uW and at the default 1000 uW
     actions = np.array([1] * 45 + [2] * 45)
     p = paper_swarm(actions, n=90)
     assert p.total_power_uw == pytest.approx(45 * 2.7 + 45 * 2.8)
     s = build_schedule(p, ScannerLimits(peak_power_uw=300.0))
     np.testing.assert_allclose(s.power_uw, p.power_uw, rtol=1e-15)  # float64: an ulp at most
+    s = build_schedule(p, ScannerLimits())  # the default 1000 uW
+    np.testing.assert_allclose(s.power_uw, p.power_uw, rtol=1e-15)  # float64: an ulp at most
+    with pytest.raises(ValueError, match=r"247\.5 uW in total, more than the peak power"):
+        build_schedule(p, ScannerLimits(peak_power_uw=200.0))  # beyond any dwell and amplitude
+    # just above the total, whole steps do not fit: each spot needs ceil(p x 2000 / 251) steps
+    with pytest.raises(ValueError, match="2025 whole dwell steps.*peak_power_uw = 251.0"):
+        build_schedule(p, ScannerLimits(peak_power_uw=251.0))
 
 
 def test_a_full_cycle_at_full_amplitude_is_the_ceiling():
