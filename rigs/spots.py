@@ -297,9 +297,10 @@ class ScannerLimits:
     """Most spots the controller accepts in one cycle."""
     amplitude_bits: int | None = None
     """Resolution of the controller's amplitude: None (default) takes it as the float32 of the
-    wire, so the requested powers are realised to float32 precision; an int b in 1..24 rounds it to a
-    multiple of 1 / (2^b - 1) (e.g. 14 for a 14-bit DDS amplitude word), and each spot must
-    then be realised within ``power_tolerance``."""
+    wire, so the requested powers are realised to float32 precision; an int b in 1..16 rounds it
+    to a multiple of 1 / (2^b - 1) (e.g. 14 for a 14-bit DDS amplitude word; the float32 on the
+    wire names each such level unambiguously), and each spot must then be realised within
+    ``power_tolerance``."""
     power_tolerance: float = 0.05
     """Largest relative error between requested and realised average power per spot (binds only
     with ``amplitude_bits``)."""
@@ -314,8 +315,8 @@ class ScannerLimits:
                 raise ValueError(f"{name}.{key} must be an int >= 1, got {value!r}")
         bits = self.amplitude_bits
         if bits is not None and (not isinstance(bits, int) or isinstance(bits, bool)
-                                 or not 1 <= bits <= 24):
-            raise ValueError(f"{name}.amplitude_bits must be None or an int in 1..24, got {bits!r}")
+                                 or not 1 <= bits <= 16):
+            raise ValueError(f"{name}.amplitude_bits must be None or an int in 1..16, got {bits!r}")
         if self.cycle_steps < self.min_dwell_steps:
             raise ValueError(f"{name}: cycle_s * step_rate_hz = {self.cycle_steps} steps is shorter "
                              f"than min_dwell_steps = {self.min_dwell_steps}")

@@ -251,6 +251,8 @@ def test_amplitude_bits_quantise_within_the_tolerance():
     level = s.amplitude[0] * (2 ** 14 - 1)
     assert level == pytest.approx(round(level), abs=1e-9)  # a whole level
     assert s.power_uw[0] == pytest.approx(0.3, rel=1e-4)  # the dwell picked to fit the level
+    on_wire = np.float32(s.amplitude[0]) * (2 ** 14 - 1)
+    assert round(float(on_wire)) == round(level)  # the float32 names the same level
     coarse = build_schedule(lone, ScannerLimits(amplitude_bits=8))
     # 0.3 uW = 1000 uW x (1 / 255) x 153 / 2000: one level, a shorter dwell
     assert coarse.dwell_steps[0] == 153 and coarse.amplitude[0] == 1 / 255
@@ -293,6 +295,7 @@ def test_schedule_arrays_are_validated():
 @pytest.mark.parametrize("kwargs", [dict(step_rate_hz=0.0), dict(min_dwell_steps=0),
                                     dict(max_spots_per_cycle=2.5), dict(cycle_s=1e-6),
                                     dict(amplitude_bits=0), dict(amplitude_bits=14.0),
+                                    dict(amplitude_bits=17),
                                     dict(peak_power_uw=math.inf)])
 def test_scanner_limits_are_validated(kwargs):
     with pytest.raises(ValueError):
