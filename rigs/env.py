@@ -24,6 +24,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from swarm_rl import keys as K
+from swarm_rl.monitoring import RIG as RIG_KEY
 from swarm_rl.rigs.calibration import Calibration
 from swarm_rl.rigs.clock import Clock
 from swarm_rl.rigs.control import STATIONARY, ActionLoop, ControlConfig, run_action
@@ -35,8 +36,9 @@ __all__ = ["RigEnv", "RigBackend", "make_rig_env", "RIG", "RIG_METRICS", "RigAbo
 
 log = logging.getLogger(__name__)
 
-RIG = "rig"
-"""Root sub-TensorDict (batch [1]) of the rig's per-step metrics (``RIG_METRICS``)."""
+RIG = RIG_KEY
+"""Root sub-TensorDict (batch [1]) of the rig's per-step metrics (``RIG_METRICS``), which the
+training loop logs under ``rig/`` (``swarm_rl.monitoring.rig_statistics``)."""
 RIG_METRICS = {
     "frame_rate_hz": "tracking frames per second of clock time during the step",
     "tracking_latency_s": "mean wall time from a frame's arrival to its tracked poses, s",

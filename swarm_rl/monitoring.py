@@ -211,3 +211,17 @@ class RunLogger:
     def close(self) -> None:
         self._logger.experiment.flush()
         self._logger.experiment.close()
+
+
+RIG = "rig"
+"""Root sub-TensorDict (batch [*]) where a rig backend writes its per-step metrics (frame rate,
+latencies, lost and new tracks, overrides, laser duty: ``swarm_rl.rigs.env.RIG_METRICS``)."""
+
+
+def rig_statistics(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Means of a rig backend's metrics under ``("next", "rig")``, if the env writes them (the
+    training loop logs them under ``rig/``)."""
+    rig = _get(td.get(_NEXT), RIG)
+    if rig is None:
+        return {}
+    return {k: v.double().mean() for k, v in rig.items() if v.is_floating_point()}

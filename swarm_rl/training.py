@@ -670,11 +670,14 @@ class _Run:
         return out
 
     def _log(self, data, rollout: dict, train_stats: dict) -> None:
-        from swarm_rl.monitoring import positions_along_rod
+        from swarm_rl.monitoring import positions_along_rod, rig_statistics
 
         cfg, step, u = self.cfg, self.counters["frames"], self.counters["updates"]
         self.logger.scalars("rollout", {**rollout, "episodes": self.counters["episodes"]}, step)
         self.logger.scalars("train", train_stats, step)
+        rig = {k: float(v) for k, v in rig_statistics(data).items()}
+        if rig:  # a rig backend's own metrics (swarm_rl.monitoring.RIG)
+            self.logger.scalars("rig", rig, step)
         self.history.append({**self.counters, **{f"rollout/{k}": v for k, v in rollout.items()},
                              **{f"train/{k}": v for k, v in train_stats.items()}})
         if cfg.histogram_every and u % cfg.histogram_every == 0:
