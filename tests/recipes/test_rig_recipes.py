@@ -22,3 +22,29 @@ def test_evaluate_refuses_a_video_or_an_unknown_backend_on_the_rig(recipe, tmp_p
         config(tmp_path, backend="emulator", video="x.mp4")
     with pytest.raises(ValueError, match="backend"):
         config(tmp_path, backend="microscope")
+
+
+def test_rotation_trains_on_the_emulator_and_logs_rig_metrics(recipe, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir = tmp_path / "rig_run"
+    summary = recipe("rotation_rig").main(["emulator", "--emulator-px", "256", "--n-agents", "4",
+                                           "--steps-per-batch", "2", "--total-steps", "4",
+                                           "--episode-length", "3", "--final-eval-steps", "1",
+                                           "--checkpoint-every", "0", "--histogram-every", "0",
+                                           "--no-progress", "--run-dir", str(run_dir)])
+    assert summary["episodes"] == 1.0
+    events = EventAccumulator(str(next((run_dir / "tb").rglob("events*"))))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    for name in ("frame_rate_hz", "tracking_latency_s", "control_latency_s", "lost", "new",
+                 "overrides", "laser_duty"):
+        assert f"rig/{name}" in tags
+    assert events.Scalars("rig/frame_rate_hz")[-1].value == pytest.approx(1 / 0.3, rel=1e-4)
+    assert "rollout/credit/computed" in tags  # counterfactual credit ran on tracked states
+
+
+def test_rotation_on_the_rig_refuses_more_than_one_env(recipe):
+    config, train = recipe("rotation_rig").RigRotationConfig, recipe("rotation_rig").TrainConfig
+    with pytest.raises(ValueError, match="num_envs"):
+        config(train=train(num_envs=2, eval_episodes=1))
