@@ -19,7 +19,7 @@ from typing import Annotated, Literal
 import tyro
 
 from swarm_rl.sweep import SweepConfig
-from swarm_rl.training import PPOConfig, TrainConfig
+from swarm_rl.config import PPOConfig, TrainConfig
 
 Layout = Literal["random", "wall", "wall_close", "target_inside_tube", "target_across_tube"]
 
@@ -96,6 +96,8 @@ def main(args: list[str] | None = None) -> list[dict]:
     cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="obstacles.py")
     from swarm_rl import studies
     from swarm_rl.envs import make_env
+    from swarm_rl.envs.model import SimModelFactory
+    from swarm_rl.envs.tasks import task_class
     from swarm_rl.sweep import RunSpec, run_study, write_rows
 
     def spec(task: str, seed: int) -> RunSpec:
@@ -106,7 +108,8 @@ def main(args: list[str] | None = None) -> list[dict]:
             train = replace(train, ppo=replace(train.ppo, gamma=0.995), key_metric="performance",
                             total_steps=cfg.transport_total_steps or train.total_steps)
         return RunSpec(f"{task}-{layout}-seed{seed}", studies.train_run, dict(
-            task=task, make_env=make_env, train=train, seed=seed, n_agents=cfg.n_agents,
+            task=task_class(task), make_env=make_env, model_factory=SimModelFactory(),
+            train=train, seed=seed, n_agents=cfg.n_agents,
             env_options={"max_steps": length, "obstacles": layout,
                          "obstacle_vision": cfg.obstacle_vision},
             eval_episodes=cfg.final_eval_episodes, eval_steps=cfg.final_eval_steps,

@@ -21,7 +21,7 @@ from typing import Annotated, Literal
 import tyro
 
 from swarm_rl.sweep import SweepConfig
-from swarm_rl.training import PPOConfig, TrainConfig
+from swarm_rl.config import PPOConfig, TrainConfig
 
 Reward = Literal["counterfactual", "team", "torque"]
 
@@ -92,13 +92,16 @@ def main(args: list[str] | None = None) -> list[dict]:
     cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="reward_comparison.py")
     from swarm_rl import studies
     from swarm_rl.envs import make_env
+    from swarm_rl.envs.model import SimModelFactory
+    from swarm_rl.envs.tasks import task_class
     from swarm_rl.sweep import RunSpec, run_study, write_rows
 
     train = replace(cfg.train, progress=False)
     specs = [RunSpec(f"{reward}-seed{seed}", studies.train_run, dict(
-        task="rotation", make_env=make_env, train=train, reward=reward, seed=seed,
+        task=task_class("rotation"), make_env=make_env,
+            model_factory=SimModelFactory(cfg.credit_substeps), train=train, reward=reward, seed=seed,
         n_agents=cfg.n_agents, env_options={"max_steps": cfg.episode_length},
-        credit_substeps=cfg.credit_substeps, eval_episodes=cfg.final_eval_episodes,
+        eval_episodes=cfg.final_eval_episodes,
         eval_steps=cfg.final_eval_steps, eval_envs=cfg.final_eval_envs, profile_steps=cfg.profile_steps,
         onset_fraction=cfg.onset_fraction)) for reward in cfg.rewards for seed in cfg.seeds]
     rows = run_study(specs, cfg.study_dir, cfg.sweep)

@@ -21,7 +21,7 @@ from typing import Annotated, Literal
 import tyro
 
 from swarm_rl.sweep import SweepConfig
-from swarm_rl.training import PPOConfig, TrainConfig
+from swarm_rl.config import PPOConfig, TrainConfig
 
 PAPER = ((0.0, 0.2, 0.5, 0.7, 1.0), (1.0, 1.0, 0.3, 0.0, 0.0))
 """The paper's normalised performance against the malfunction fraction (MODEL.md §12.5)."""
@@ -90,6 +90,8 @@ def main(args: list[str] | None = None) -> list[dict]:
 
     from swarm_rl import load_run, studies
     from swarm_rl.envs import make_env
+    from swarm_rl.envs.model import SimModelFactory
+    from swarm_rl.envs.tasks import task_class
     from swarm_rl.envs.transforms import MalfunctionTransform
     from swarm_rl.sweep import RunSpec, run_study, write_rows
     from swarm_rl.training import seed_everything
@@ -97,7 +99,8 @@ def main(args: list[str] | None = None) -> list[dict]:
     run = cfg.run
     if run is None:
         spec = RunSpec("policy", studies.train_run, dict(
-            task="rotation", make_env=make_env, train=replace(cfg.train, progress=False),
+            task=task_class("rotation"), make_env=make_env,
+            model_factory=SimModelFactory(), train=replace(cfg.train, progress=False),
             n_agents=cfg.train_n_agents, env_options={"max_steps": cfg.train_episode_length},
             eval_episodes=1, eval_steps=cfg.max_steps, eval_envs=1))
         (row,) = run_study([spec], cfg.study_dir, replace(cfg.sweep, workers=min(cfg.sweep.workers, 1)))

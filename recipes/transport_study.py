@@ -22,7 +22,7 @@ import numpy as np
 import tyro
 
 from swarm_rl.sweep import SweepConfig
-from swarm_rl.training import PPOConfig, TrainConfig
+from swarm_rl.config import PPOConfig, TrainConfig
 
 
 @dataclass(frozen=True)
@@ -100,13 +100,16 @@ def main(args: list[str] | None = None) -> dict:
     cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="transport_study.py")
     from swarm_rl import load_run, studies
     from swarm_rl.envs import make_env
+    from swarm_rl.envs.model import SimModelFactory
+    from swarm_rl.envs.tasks import task_class
     from swarm_rl.evaluation import evaluate
     from swarm_rl.sweep import RunSpec, run_study, write_rows
     from swarm_rl.training import seed_everything
 
     def spec(name: str, n: int) -> RunSpec:
         return RunSpec(name, studies.train_run, dict(
-            task="transport", make_env=make_env, train=replace(cfg.train, progress=False),
+            task=task_class("transport"), make_env=make_env,
+            model_factory=SimModelFactory(), train=replace(cfg.train, progress=False),
             n_agents=n, env_options={"max_steps": cfg.train_episode_length}, eval_episodes=1,
             eval_steps=cfg.max_steps, eval_envs=1))
 

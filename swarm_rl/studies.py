@@ -33,19 +33,21 @@ __all__ = ["train_run", "episode_curve", "curve_milestones", "rod_position_profi
 
 
 # ------------------------------------------------------------------------------ training runs
-def train_run(run_dir: Path, *, task: str, make_env: Callable, train, reward: str = "counterfactual",
+def train_run(run_dir: Path, *, task, make_env: Callable, train, reward: str = "counterfactual",
               n_agents: int = 30, env_options: Mapping[str, Any] | None = None,
-              credit_scale: float = 10.0, credit_substeps: int | None = None,
+              credit_scale: float = 10.0, model_factory: Callable | None = None,
               eval_episodes: int = 10, eval_steps: int = 1000, eval_envs: int = 5,
               profile_steps: int = 0, video_steps: int = 0, seed: int | None = None,
               onset_fraction: float = 0.25, **labels) -> dict:
-    """One training of a study (a :class:`swarm_rl.sweep.RunSpec` function): train ``task`` with
+    """One training of a study (a :class:`swarm_rl.sweep.RunSpec` function): train ``task`` (the
+    task's class, injected by the recipe: anything with ``name`` and ``training_defaults(reward)``) with
     ``train`` (a ``TrainConfig``; ``seed`` overrides its seed) and the ``reward`` scheme, write
     ``history.csv`` (one row per update) and ``curve.csv`` (per-episode rod |omega| or task
     performance), evaluate ``eval_episodes`` x ``eval_steps`` into ``eval.json``/``eval.csv``,
     optionally profile robot positions along the rod (``profile_steps``) and write a video
     (``video_steps``). Returns the eval summary (``eval_*``), the curve's milestones and
     ``labels`` (extra columns such as the study's own names)."""
+    name = task.name
     from swarm_rl.evaluation import evaluate_to_files
     from swarm_rl.run import load_run
     from swarm_rl.sweep import write_rows
@@ -54,35 +56,36 @@ def train_run(run_dir: Path, *, task: str, make_env: Callable, train, reward: st
 
     if seed is not None:
         train = dataclasses.replace(train, seed=seed)
-    train = dataclasses.replace(train, ppo=train.ppo.resolve(task, reward), progress=False)
+    train = dataclasses.replace(train, ppo=train.ppo.resolve(task.training_defaults(reward)), progress=False)
     options = {"n_agents": n_agents, **dict(env_options or {})}
     credit = {"scale": credit_scale} if reward == "counterfactual" else {}
-    result = train_loop(train, functools.partial(make_env, task, **options), run_dir=run_dir,
-                        task=task, env_options=options,
-                        transform_factory=RewardFactory(reward, credit, credit_substeps),
+    result = train_loop(train, functools.partial(make_env, name, **options), run_dir=run_dir,
+                        task=name, env_options=options,
+                        transform_factory=RewardFactory(reward, credit,
+                                                       model_factory if reward == "counterfactual" else None),
                         resume=(Path(run_dir) / "checkpoint.pt").exists(),
                         recipe_config={"study_run": labels, "reward": reward})
     write_rows(result.history, Path(run_dir) / "history.csv")
-    metric = "abs_omega" if task == "rotation" else "performance"
+    metric = "abs_omega" if name == "rotation" else "performance"
     episode_length = options.get("max_steps", 370)
     curve = episode_curve(result.history, metric, episode_length, train.num_envs * train.collectors)
     write_rows([{"episode": e, metric: v} for e, v in enumerate(curve)], Path(run_dir) / "curve.csv")
-    out = {**labels, **curve_milestones(curve, onset_fraction=onset_fraction),
+    out = {"task": name, **labels, **curve_milestones(curve, onset_fraction=onset_fraction),
            "frames": result.counters["frames"], "episodes": result.counters["episodes"]}
     policy = load_run(run_dir).policy
-    eval_env = make_env(task, **{**options, "max_steps": eval_steps},
+    eval_env = make_env(name, **{**options, "max_steps": eval_steps},
                         num_envs=min(eval_envs, eval_episodes), seed=train.seed + 1)
     summary = evaluate_to_files(policy, eval_env, Path(run_dir) / "eval", episodes=eval_episodes,
                                 max_steps=eval_steps, info={"counters": result.counters})
     out.update({f"eval_{k}": v for k, v in summary.items()})
     if profile_steps:
-        env = make_env(task, **{**options, "max_steps": profile_steps}, num_envs=eval_envs,
+        env = make_env(name, **{**options, "max_steps": profile_steps}, num_envs=eval_envs,
                        seed=train.seed + 2)
         out.update(rod_position_profile(policy, env, steps=profile_steps))
     if video_steps:
         from swarm_rl.video import record_episode, write_video
 
-        env = make_env(task, **{**options, "max_steps": video_steps}, num_envs=1, seed=train.seed + 3)
+        env = make_env(name, **{**options, "max_steps": video_steps}, num_envs=1, seed=train.seed + 3)
         episode = record_episode(policy, env, max_steps=video_steps, stride=1,
                                  rod_length_um=env.params.rod_length_um)
         write_video(episode.frames, Path(run_dir) / "video.mp4", fps=10)
