@@ -1,7 +1,9 @@
-"""The recipes on the rig emulator: a policy trained in simulation evaluated zero-shot."""
+"""The recipes on the rig emulator: a policy trained in simulation evaluated zero-shot, and a
+short training run with counterfactual credit from tracked states that logs rig/ metrics."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -28,11 +30,11 @@ def test_rotation_trains_on_the_emulator_and_logs_rig_metrics(recipe, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     run_dir = tmp_path / "rig_run"
-    summary = recipe("rotation_rig").main(["emulator", "--emulator-px", "256", "--n-agents", "4",
-                                           "--steps-per-batch", "2", "--total-steps", "4",
-                                           "--episode-length", "3", "--final-eval-steps", "1",
-                                           "--checkpoint-every", "0", "--histogram-every", "0",
-                                           "--no-progress", "--run-dir", str(run_dir)])
+    summary = recipe("rotation").main(["emulator", "--emulator-px", "256", "--n-agents", "4",
+                                       "--steps-per-batch", "2", "--total-steps", "4",
+                                       "--episode-length", "3", "--final-eval-steps", "1",
+                                       "--checkpoint-every", "0", "--histogram-every", "0",
+                                       "--no-progress", "--run-dir", str(run_dir)])
     assert summary["episodes"] == 1.0
     events = EventAccumulator(str(next((run_dir / "tb").rglob("events*"))))
     events.Reload()
@@ -44,7 +46,12 @@ def test_rotation_trains_on_the_emulator_and_logs_rig_metrics(recipe, tmp_path):
     assert "rollout/credit/computed" in tags  # counterfactual credit ran on tracked states
 
 
-def test_rotation_on_the_rig_refuses_more_than_one_env(recipe):
-    config, train = recipe("rotation_rig").RigRotationConfig, recipe("rotation_rig").TrainConfig
+def test_rotation_on_the_rig_refuses_what_one_rig_cannot_do(recipe):
+    module = recipe("rotation")
+    rig = module.PRESETS["emulator"][1]
     with pytest.raises(ValueError, match="num_envs"):
-        config(train=train(num_envs=2, eval_episodes=1))
+        dataclasses.replace(rig, train=dataclasses.replace(rig.train, num_envs=2))
+    with pytest.raises(ValueError, match="experiment"):
+        dataclasses.replace(rig, physics="reference")
+    with pytest.raises(ValueError, match="backend"):
+        dataclasses.replace(rig, backend="microscope")
