@@ -20,3 +20,23 @@ def test_core_contract_lists_every_core_module():
     missing = modules - set(core["source_modules"])
     assert not missing, f"add {sorted(missing)} to the core contract in pyproject.toml"
     assert set(core["forbidden_modules"]) == {"swarm_rl.envs", "swarm_rl.rigs"}
+
+
+def test_test_modules_have_unique_basenames():
+    # pytest's default ("prepend") import mode imports test files by basename: two test_x.py in
+    # different folders make the whole-suite run fail at collection.
+    names = [p.name for p in (ROOT / "tests").rglob("test_*.py")]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    assert not dupes, f"test files sharing a basename: {dupes}"
+
+
+def test_importing_the_rig_package_loads_no_torch():
+    # Everything below rigs/env.py is numpy/OpenCV for a lab's own scripts; the TorchRL face is a
+    # lazy export.
+    import subprocess
+    import sys
+
+    code = ("import sys, swarm_rl.rigs as r; r.Calibration; r.ActionLoop; "
+            "assert 'torch' not in sys.modules, 'torch loaded'; r.make_rig_env; "
+            "assert 'torch' in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
