@@ -19,7 +19,7 @@ from swarm_rl.rigs.clock import RealClock, VirtualClock
 from swarm_rl.rigs.control import ControlConfig
 from swarm_rl.rigs.drivers import DeviceTransform, MemoryDriver, RecordingDriver, StreamDriver
 from swarm_rl.rigs.safety import InterlockConfig
-from swarm_rl.rigs.spots import PowerLimits, SpotConfig
+from swarm_rl.rigs.spots import PowerLimits, ScannerLimits, SpotConfig
 from swarm_rl.rigs.tracking import TrackingConfig
 
 __all__ = ["RigConfig", "SourceKind", "DriverKind", "make_clock", "rig_parts"]
@@ -61,7 +61,15 @@ class RigConfig:
     max_spot_uw: float = 4.0
     """Safety clamp per spot, uW."""
     max_total_uw: float = 600.0
-    """Safety clamp on all spots together, uW."""
+    """Safety clamp on all spots together, uW; at most ``peak_power_uw``."""
+    peak_power_uw: float = 1000.0
+    """Power at the sample with the beam parked on one spot at full amplitude, uW. A lab
+    measurement (power meter at the sample plane); the scan schedule shares it out among the spots,
+    so it bounds their summed average power."""
+    amplitude_bits: int | None = None
+    """Resolution of the scanner controller's amplitude: None (default) a float amplitude (the
+    wire's float32); an int b in 1..16 for b-bit amplitude words (e.g. 14 for a 14-bit DDS), which
+    the schedule then rounds each spot's amplitude to."""
     field_size_um: tuple[float, float] = (600.0, 700.0)
     """Field of view of the boundary override, width x height, um."""
     field_centre_um: tuple[float, float] = (0.0, 0.0)
@@ -99,13 +107,21 @@ class RigConfig:
             v = getattr(self, key)
             if v is not None and not _positive(v):
                 raise ValueError(f"{name}.{key} must be a finite number > 0 or None, got {v!r}")
-        for key in ("ack_timeout_s", "max_spot_uw", "max_total_uw", "action_period_s",
+        for key in ("ack_timeout_s", "max_spot_uw", "max_total_uw", "peak_power_uw", "action_period_s",
                     "tracking_period_s", "max_step_um"):
             if not _positive(getattr(self, key)):
                 raise ValueError(f"{name}.{key} must be a finite number > 0, got {getattr(self, key)!r}")
         if not (isinstance(self.scanner_port, int) and not isinstance(self.scanner_port, bool)
                 and 0 < self.scanner_port < 65536):
             raise ValueError(f"{name}.scanner_port must be an int in 1..65535, got {self.scanner_port!r}")
+        bits = self.amplitude_bits
+        if bits is not None and not (isinstance(bits, int) and not isinstance(bits, bool)
+                                     and 1 <= bits <= 16):
+            raise ValueError(f"{name}.amplitude_bits must be None or an int in 1..16, got {bits!r}")
+        if self.max_total_uw > self.peak_power_uw:
+            raise ValueError(f"{name}: max_total_uw ({self.max_total_uw} uW) exceeds peak_power_uw "
+                             f"({self.peak_power_uw} uW): the clamp would never bind and patterns in "
+                             f"between would be refused (laser off); lower max_total_uw")
         if not (isinstance(self.keep_frames, int) and not isinstance(self.keep_frames, bool)
                 and self.keep_frames >= 0):
             raise ValueError(f"{name}.keep_frames must be an int >= 0, got {self.keep_frames!r}")
@@ -129,6 +145,11 @@ class RigConfig:
         return ControlConfig(action_period_s=self.action_period_s, field_size_um=self.field_size_um,
                              field_centre_um=self.field_centre_um, margin_um=self.margin_um,
                              spots=self.spots)
+
+    def scanner(self) -> ScannerLimits:
+        """The scanner's limits for the scan schedule (peak power, amplitude resolution; the
+        deflector's timing at ``ScannerLimits``' defaults)."""
+        return ScannerLimits(peak_power_uw=self.peak_power_uw, amplitude_bits=self.amplitude_bits)
 
     def interlock(self) -> InterlockConfig:
         return InterlockConfig(tracking_period_s=self.tracking_period_s, watchdog_thread=self.watchdog_thread,
@@ -237,9 +258,9 @@ def rig_parts(config: RigConfig) -> dict:
         if config.driver == "stream":
             driver = StreamDriver(clock, config.scanner_port, config.scanner_host,
                                   ack_timeout_s=config.ack_timeout_s, allow_remote=config.allow_remote,
-                                  transform=transform, limits=limits)
+                                  transform=transform, device=config.scanner(), limits=limits)
         else:
-            driver = MemoryDriver(clock, transform=transform, limits=limits)
+            driver = MemoryDriver(clock, transform=transform, device=config.scanner(), limits=limits)
         if config.laser_log:
             driver = RecordingDriver(config.laser_log, clock, inner=driver)
     except BaseException:
