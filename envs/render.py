@@ -13,14 +13,15 @@ import numpy as np
 
 from swarm_rl.envs.tasks import segment_points
 
-__all__ = ["render_frame"]
+__all__ = ["render_frame", "TEAM_COLOURS"]
 
 ROBOT_RADIUS_UM = 3.0
 """Drawn robot radius (6 um spheres)."""
 ROD_WIDTH_UM = 6.0
 """Drawn rod width (the paper's 6 um thick rods)."""
-_TEAM_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (140, 86, 75),
-                 (227, 119, 194), (23, 190, 207), (188, 189, 34)]  # RGB
+TEAM_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (148, 103, 189), (140, 86, 75),
+                (227, 119, 194), (23, 190, 207), (188, 189, 34)]  # RGB
+"""RGB colour of team (or rod) ``k``: ``TEAM_COLOURS[k % len(TEAM_COLOURS)]``."""
 
 
 def render_frame(robots, rods, *, target=None, obstacles=None, present=None, team=None,
@@ -70,7 +71,7 @@ def render_frame(robots, rods, *, target=None, obstacles=None, present=None, tea
         cv2.line(img, *[tuple(int(v) for v in p) for p in px(ends)], (120, 220, 120),
                  max(1, round(ROD_WIDTH_UM * scale)), cv2.LINE_AA)
     for r, ends in enumerate(segment_points(rods, rod_length_um, 2)):
-        colour = (139, 90, 43) if team is None else _TEAM_COLOURS[r % len(_TEAM_COLOURS)]
+        colour = (139, 90, 43) if team is None else TEAM_COLOURS[r % len(TEAM_COLOURS)]
         a, b = [tuple(int(v) for v in p) for p in px(ends)]
         cv2.line(img, a, b, colour, max(2, round(ROD_WIDTH_UM * scale)), cv2.LINE_AA)
         if sense is not None:  # an arc arrow showing the commanded sense
@@ -79,7 +80,7 @@ def render_frame(robots, rods, *, target=None, obstacles=None, present=None, tea
     for i in np.flatnonzero(present):
         x, y, th = robots[i]
         c = tuple(int(v) for v in px([x, y]))
-        body = (200, 200, 200) if team is None else _TEAM_COLOURS[int(team[i]) % len(_TEAM_COLOURS)]
+        body = (200, 200, 200) if team is None else TEAM_COLOURS[int(team[i]) % len(TEAM_COLOURS)]
         cv2.circle(img, c, radius, body, -1, cv2.LINE_AA)
         # cap: the back half-disc (opposite the heading); OpenCV angles run clockwise in the image
         start = -math.degrees(th) + 90.0

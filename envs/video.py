@@ -1,7 +1,7 @@
 """Video of a multi-rod demo run (the paper's Fig. 7B): team colours, trajectories, rod angles.
 
 A ``swarm_rl.multirod.DemoRecorder``: each recorded state becomes one frame of ``demo.mp4``
-(OpenCV ``VideoWriter``), drawn by :func:`swarm_rl.envs.render.render_frame` in a field of view
+(through ``swarm_rl.mp4.Mp4Writer``), drawn by :func:`swarm_rl.envs.render.render_frame` in a field of view
 fixed at the start, with every robot's trajectory so far and per rod its initial orientation
 (dashed), its commanded sense (arc arrow) and its turned angle.
 """
@@ -14,8 +14,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from swarm_rl.envs.render import _TEAM_COLOURS, render_frame
+from swarm_rl.envs.render import TEAM_COLOURS, render_frame
 from swarm_rl.envs.tasks import segment_points
+from swarm_rl.mp4 import Mp4Writer
 
 __all__ = ["DemoVideo"]
 
@@ -41,7 +42,7 @@ class DemoVideo:
         self.rod_length_um, self.n_beads = float(rod_length_um), int(n_beads)
         self.fps, self.size_px, self.margin_um = float(fps), size_px, float(margin_um)
         self.trail_actions = trail_actions
-        self._writer: cv2.VideoWriter | None = None
+        self._writer: Mp4Writer | None = None
         self._trail: list[np.ndarray] = []  # per recorded state: (N, 2) um
         self._start_rods: np.ndarray | None = None
         self.frames = 0
@@ -53,11 +54,7 @@ class DemoVideo:
         self._extent = float(np.ptp(points, axis=0).max()) + 2.0 * self.margin_um
         self._scale = self.size_px / self._extent  # px per um
         self._start_rods = state.rods.copy()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps,
-                                       (self.size_px, self.size_px))
-        if not self._writer.isOpened():
-            raise OSError(f"OpenCV cannot write an mp4 video to {self.path}")
+        self._writer = Mp4Writer(self.path, self.fps, overwrite=True, colour="rgb", make_dirs=True)
 
     def _px(self, xy) -> np.ndarray:
         """um (..., 2), y up -> integer pixels (..., 2) (col, row), as render_frame maps them."""
@@ -77,13 +74,13 @@ class DemoVideo:
         ring = max(3, round(3.0 * self._scale) + 2)  # team colour ring: the dark caps hide the body tint
         for i in np.flatnonzero(state.present):
             cv2.circle(frame, tuple(int(v) for v in self._px(state.robots[i, :2])), ring,
-                       _TEAM_COLOURS[int(team[i]) % len(_TEAM_COLOURS)], 1, cv2.LINE_AA)
+                       TEAM_COLOURS[int(team[i]) % len(TEAM_COLOURS)], 1, cv2.LINE_AA)
         for r in range(len(state.rods)):
             self._rod_overlay(frame, r, state.rods[r], float(angle_rad[r]), int(commanded[r]),
                               bool(mirrored[r]))
         cv2.putText(frame, f"action {action}   t = {state.time_s:.0f} s", (10, 22),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
-        self._writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        self._writer.write(frame)
         self.frames += 1
 
     def _trails(self, team) -> np.ndarray:
@@ -97,14 +94,14 @@ class DemoVideo:
             ok = np.isfinite(path).all(-1)
             if ok.sum() < 2:
                 continue
-            colour = np.array(_TEAM_COLOURS[int(team[i]) % len(_TEAM_COLOURS)], dtype=np.float64)
+            colour = np.array(TEAM_COLOURS[int(team[i]) % len(TEAM_COLOURS)], dtype=np.float64)
             tint = tuple(int(c) for c in 0.45 * colour + 0.55 * 255.0)
             cv2.polylines(canvas, [self._px(path[ok])], False, tint, 1, cv2.LINE_AA)
         return canvas
 
     def _rod_overlay(self, frame, r, rod, angle_rad, sense, mirrored) -> None:
         """Dashed initial orientation through the rod's centre, commanded-sense arc arrow, label."""
-        colour = _TEAM_COLOURS[r % len(_TEAM_COLOURS)]
+        colour = TEAM_COLOURS[r % len(TEAM_COLOURS)]
         half = self.rod_length_um / 2.0
         phi0 = float(self._start_rods[r, 2])
         axis = np.array([math.cos(phi0), math.sin(phi0)])
@@ -132,5 +129,5 @@ class DemoVideo:
     def close(self) -> None:
         """Finish the file (also after Ctrl-C: every frame written so far is kept)."""
         if self._writer is not None:
-            self._writer.release()
+            self._writer.close()
             self._writer = None

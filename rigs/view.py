@@ -29,6 +29,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from swarm_rl.mp4 import Mp4Writer
+
 __all__ = [
     "COLOURS",
     "STATUS_FIELDS",
@@ -890,73 +892,20 @@ poll();
 
 # --------------------------------------------------------------------------- the run's video
 
-class VideoRecorder:
-    """The run's video: overlaid BGR frames into an MPEG-4 file (cv2.VideoWriter, mp4v).
+class VideoRecorder(Mp4Writer):
+    """The run's video: overlaid BGR frames into an MPEG-4 file (a :class:`swarm_rl.mp4.Mp4Writer`).
 
     The file is opened at the first frame (its size sets the video's); every frame must have
     that size; an odd width or height gets one black column or row (MPEG-4 needs even sizes).
-    An existing file is an error unless ``overwrite``. :meth:`close` finalises the file (context
-    manager); without any frame no file is written.
+    An existing file is an error unless ``overwrite``; the folder must exist. :meth:`close`
+    finalises the file (context manager); without any frame no file is written.
     """
 
     def __init__(self, path: str | os.PathLike, fps: float, *, overwrite: bool = False):
-        self.path = Path(path)
-        if self.path.suffix.lower() not in (".mp4", ".m4v", ".mov"):
+        if Path(path).suffix.lower() not in (".mp4", ".m4v", ".mov"):
             raise ValueError(f"path: expected an .mp4 (or .m4v/.mov) file for mp4v, got {str(path)!r}")
-        self.fps = _finite(fps, "fps", minimum=0.0, strict=True)
-        if not isinstance(overwrite, bool):
-            raise TypeError(f"overwrite: expected bool, got {overwrite!r}")
-        self.overwrite = overwrite
-        self._check_target()
-        self._writer: cv2.VideoWriter | None = None
-        self._size: tuple[int, int] | None = None  # (W, H)
-        self._closed = False
-        self.frames_written = 0
-        """Frames written so far."""
-
-    def _check_target(self):
-        if self.path.exists() and not self.overwrite:
-            raise FileExistsError(f"{self.path} exists; pass overwrite=True to replace it")
-        if not self.path.parent.is_dir():
-            raise FileNotFoundError(f"{self.path.parent} is not a directory")
+        super().__init__(path, fps, overwrite=overwrite, colour="bgr")
 
     def write(self, frame_bgr: np.ndarray) -> None:
         """Append one (H, W, 3) BGR uint8 frame (or (H, W) grey, stored as BGR)."""
-        if self._closed:
-            raise RuntimeError(f"video {self.path}: write() after close()")
-        img = _bgr_copy(frame_bgr, "frame_bgr", copy=False)  # checks type, dtype and shape
-        size = (img.shape[1], img.shape[0])
-        if self._writer is None:
-            self._open(size)
-        elif size != self._size:
-            raise ValueError(f"frame_bgr: video {self.path} is {self._size[0]}x{self._size[1]}, "
-                             f"got a {size[0]}x{size[1]} frame")
-        pad_h, pad_w = img.shape[0] % 2, img.shape[1] % 2
-        if pad_h or pad_w:  # MPEG-4 needs even sizes: pad rather than let the codec crop
-            img = cv2.copyMakeBorder(img, 0, pad_h, 0, pad_w, cv2.BORDER_CONSTANT, value=0)
-        self._writer.write(img)
-        self.frames_written += 1
-
-    def _open(self, size: tuple[int, int]):
-        self._check_target()  # again: the file may have appeared since construction
-        even = (size[0] + size[0] % 2, size[1] + size[1] % 2)
-        writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, even)
-        if not writer.isOpened():
-            raise OSError(f"video {self.path}: cv2.VideoWriter (mp4v, {size[0]}x{size[1]}, "
-                          f"{self.fps} fps) could not open the file")
-        self._writer, self._size = writer, size
-
-    def close(self) -> None:
-        """Finalise the file (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        if self._writer is not None:
-            self._writer.release()
-            self._writer = None
-
-    def __enter__(self) -> VideoRecorder:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        super().write(frame_bgr)

@@ -1,5 +1,5 @@
 """Videos of episodes: a fixed field of view, an overlay (scale bar, time, rod omega or target
-distance) on the env's rendered frames, MP4 files through OpenCV and GIFs for TensorBoard.
+distance) on the env's rendered frames, MP4 files (through ``swarm_rl.mp4``) and GIFs for TensorBoard.
 
 Used by ``recipes/evaluate.py --video``, the study recipes and the training loop's ``eval/video``.
 The env is injected (anything with ``render(index, extent_um=, center_um=)`` and the swarm key
@@ -21,6 +21,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from swarm_rl import keys as K
+from swarm_rl.mp4 import Mp4Writer
 
 __all__ = ["View", "fixed_view", "view_for", "step_overlay", "annotate", "record_episode", "write_video",
            "read_video_info", "gif_bytes", "ACTION_S"]
@@ -182,8 +183,9 @@ def record_episode(policy, env, *, max_steps: int, index: int = 0, stride: int =
 
 
 def write_video(frames, path: str | os.PathLike, *, fps: float = 10.0) -> Path:
-    """Write RGB uint8 frames [H, W, 3] (all the same size) to an MP4 (OpenCV ``VideoWriter``,
-    ``mp4v`` codec); returns the path."""
+    """Write RGB uint8 frames [H, W, 3] (all the same size) to an MP4 (:class:`swarm_rl.mp4.Mp4Writer`,
+    ``mp4v`` codec; an existing file is replaced, an odd size padded by one black row or column);
+    returns the path."""
     frames = list(frames)
     if not frames:
         raise ValueError("write_video needs at least one frame, got none")
@@ -195,15 +197,9 @@ def write_video(frames, path: str | os.PathLike, *, fps: float = 10.0) -> Path:
     if not (isinstance(fps, (int, float)) and fps > 0):
         raise ValueError(f"fps must be a positive number, got {fps!r}")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    if not writer.isOpened():
-        raise OSError(f"OpenCV could not open a video writer for {path} (mp4v, {w}x{h})")
-    try:
+    with Mp4Writer(path, fps, overwrite=True, colour="rgb", make_dirs=True) as writer:
         for f in frames:
-            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    finally:
-        writer.release()
+            writer.write(f)
     return path
 
 
