@@ -48,8 +48,9 @@ RIG_METRICS = {
     "lost": "robots whose track was lost during the step",
     "new": "robots that took a slot during the step (new or found again)",
     "overrides": "robots the boundary override (or the intruder rule) drove during the step",
-    "laser_duty": "mean share of the scan cycle the beam spent on spots",
+    "laser_duty": "share of the step's patterns (one per frame interval) with the laser on",
     "laser_power_uw": "mean total average power of the spots in force, uW",
+    "laser_power_fraction": "mean total average power of the spots over the scanner's peak power",
     "aborted": "1 when the loop could not go on (the step ended early, laser off)",
 }
 """The ``("rig", name)`` entries, float32 [1] each, logged under ``rig/`` in TensorBoard."""
@@ -96,18 +97,21 @@ class _Stats:
 
     def __init__(self) -> None:
         self.frames = self.bad = self.lost = self.new = 0
-        self.track_s = self.control_s = self.duty = self.power = 0.0
+        self.sends = self.on = 0  # patterns sent, those with spots
+        self.track_s = self.control_s = self.power = self.power_fraction = 0.0
         self.t_first = self.t_last = math.nan
         self.aborted = False
 
     def as_tensors(self, overrides: int) -> dict[str, torch.Tensor]:
         n = max(self.frames, 1)
+        m = max(self.sends, 1)  # one pattern per frame but the last (which ends the action)
         span = self.t_last - self.t_first
         rate = (self.frames - 1) / span if self.frames > 1 and span > 0 else 0.0
         values = {"frame_rate_hz": rate, "tracking_latency_s": self.track_s / n,
                   "control_latency_s": self.control_s / n, "frames": self.frames,
                   "bad_frames": self.bad, "lost": self.lost, "new": self.new, "overrides": overrides,
-                  "laser_duty": self.duty / n, "laser_power_uw": self.power / n,
+                  "laser_duty": self.on / m, "laser_power_uw": self.power / m,
+                  "laser_power_fraction": self.power_fraction / m,
                   "aborted": float(self.aborted)}
         return {k: torch.tensor([float(v)], dtype=torch.float32) for k, v in values.items()}
 
@@ -264,9 +268,12 @@ class RigEnv(EnvBase):
         applied = loop.applied
         ok = applied >= 0
         self._drove[np.flatnonzero(ok), applied[ok]] += 1
-        schedule = getattr(self.driver, "schedule", None)
-        s.duty += 0.0 if schedule is None else schedule.duty
-        s.power += self.driver.last_pattern.total_power_uw
+        pattern = self.driver.last_pattern
+        s.sends += 1
+        s.on += not pattern.is_off
+        s.power += pattern.total_power_uw
+        schedule = getattr(self.driver, "schedule", None)  # None: off, or a driver without one
+        s.power_fraction += 0.0 if schedule is None else schedule.power_fraction
 
     # ------------------------------------------------------------------ reset
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

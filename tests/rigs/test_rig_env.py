@@ -26,7 +26,7 @@ from swarm_rl.rigs.drivers import DriverError, MemoryDriver
 from swarm_rl.rigs.emulator import Emulator, EmulatorConfig
 from swarm_rl.rigs.env import RIG, RIG_METRICS, RigAborted, RigBackend, RigEnv, make_rig_env
 from swarm_rl.rigs.safety import InterlockConfig
-from swarm_rl.rigs.spots import SpotConfig
+from swarm_rl.rigs.spots import ScannerLimits, SpotConfig
 
 SMALL = EmulatorConfig(shape_px=(256, 256), um_per_px=0.6, noise=False)
 OPTIONS = dict(emulator=SMALL, n_substeps=150, max_steps=3)  # 150 x 20 ms: 3 s actions
@@ -96,6 +96,9 @@ def test_a_random_episode_tracks_the_true_state():
         assert rig["frame_rate_hz"] == pytest.approx(1 / 0.3, rel=1e-6)  # frames every 0.3 s
         assert rig["frames"] == 11 and rig["aborted"] == 0.0  # 0 s .. 3 s: 11 frames
         assert rig["laser_power_uw"] > 0
+        assert rig["laser_duty"] == 1.0  # robots in view all along: spots in every frame interval
+        # the emulator's scanner: the default 1000 uW peak; 1e-6: float32 metrics
+        assert rig["laser_power_fraction"] == pytest.approx(rig["laser_power_uw"] / 1000.0, rel=1e-6)
     assert td["truncated"].item() and td["done"].item()  # max_steps = 3
     assert len(errors) >= 12 and np.median(errors) < 0.2  # the 0.2 um tracking target
     rod_true, rod_tracked = emu.true_state().rods_um[0], td[K.RODS][0, 0].numpy()
@@ -195,8 +198,8 @@ class Source:
 
 
 class FlakyDriver(MemoryDriver):
-    def __init__(self, clock):
-        super().__init__(clock)
+    def __init__(self, clock, **kwargs):
+        super().__init__(clock, **kwargs)
         self.fail_after = None
 
     def _emit(self, pattern, schedule, spots_dev, t_s):
@@ -205,11 +208,11 @@ class FlakyDriver(MemoryDriver):
         super()._emit(pattern, schedule, spots_dev, t_s)
 
 
-def spoilable_env(n_agents=3):
+def spoilable_env(n_agents=3, **driver_options):
     template = make_env("rotation", n_agents=n_agents, num_envs=1, physics="experiment", n_substeps=150,
                         max_steps=5)
     clock = VirtualClock()
-    driver = FlakyDriver(clock)
+    driver = FlakyDriver(clock, **driver_options)
     emu = Emulator(SMALL, 0, clock=clock, driver=driver)
     source = Source(emu)
     backend = RigBackend(source=source, driver=driver, calibration=emu.calibration, clock=clock,
@@ -271,6 +274,36 @@ def test_nan_poses_warn_and_the_robot_counts_as_lost(caplog):
     assert td[K.AGENTS, K.OVERRIDDEN][0].tolist() == [True, False, False]  # lost for a frame
     assert td[K.AGENTS, K.PRESENT][0].tolist() == [False, True, True]
     assert torch.isfinite(td[K.ROBOTS]).all() and env.driver.last_pattern.is_off
+    env.close()
+
+
+def test_laser_metrics_count_the_frames_without_spots_and_use_the_scanners_peak_power():
+    env, source, td = spoilable_env(n_agents=1, device=ScannerLimits(peak_power_uw=250.0))
+    update = env.tracker.update_detections
+    calls = []
+
+    def nan_once(det, t_s):  # the only robot untracked in one frame: no spot for its interval
+        state = update(det, t_s)
+        calls.append(t_s)
+        if len(calls) == 4:
+            state.robots_um[0] = np.nan
+        return state
+
+    env.tracker.update_detections = nan_once
+    seen, send = [], env.driver.send
+
+    def record(pattern):  # the patterns as realised (clamped, scheduled)
+        seen.append(send(pattern))
+        return seen[-1]
+
+    env.driver.send = record
+    rig = {k: float(v) for k, v in act(env, td, [1])[RIG].items()}
+    assert rig["frames"] == 11 and len(seen) == 10  # 10 patterns: one per frame interval
+    assert sum(p.is_off for p in seen) == 1
+    assert rig["laser_duty"] == pytest.approx(0.9, rel=1e-6)  # 1e-6: float32 metrics
+    power_uw = np.mean([p.total_power_uw for p in seen])
+    assert rig["laser_power_uw"] == pytest.approx(power_uw, rel=1e-6)
+    assert rig["laser_power_fraction"] == pytest.approx(power_uw / 250.0, rel=1e-6)
     env.close()
 
 
