@@ -138,8 +138,7 @@ def main(args: list[str] | None = None) -> list[dict]:
                 if row["task"] == "transport" else
                 f"|omega| {row['eval_abs_omega_mean']:.4g} +- {row['eval_abs_omega_std']:.2g}")
         print(f"{row['task']} ({row['layout']}): {what} over {row['runs']} seeds")
-    print(f"{cfg.study_dir}/obstacles.csv" + (f", {png}" if png else " (no PNG: pip install "
-                                              "'swarm-rl[plots]')"))
+    print(studies.outputs_line(cfg.study_dir / "obstacles.csv", png))
     return summary
 
 

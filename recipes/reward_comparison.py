@@ -131,8 +131,7 @@ def main(args: list[str] | None = None) -> list[dict]:
               f"{row['eval_abs_omega_mean']:.4g} +- {row['eval_abs_omega_std']:.2g}, onset "
               f"{row['episodes_to_onset_mean']:.3g}, 90% {row['episodes_to_90_mean']:.3g} episodes, "
               f"end fraction {row['end_fraction_mean']:.3g} ({row['runs']} runs)")
-    print(f"{cfg.study_dir}/summary.csv" + (f", {png}" if png else " (no PNG: pip install "
-                                             "'swarm-rl[plots]')"))
+    print(studies.outputs_line(cfg.study_dir / "summary.csv", png))
     return summary
 
 

@@ -93,20 +93,14 @@ def main(args: list[str] | None = None) -> list[dict]:
     from swarm_rl.envs.model import SimModelFactory
     from swarm_rl.envs.tasks import task_class
     from swarm_rl.envs.transforms import MalfunctionTransform
-    from swarm_rl.sweep import RunSpec, run_study, write_rows
+    from swarm_rl.sweep import write_rows
     from swarm_rl.training import seed_everything
 
-    run = cfg.run
-    if run is None:
-        spec = RunSpec("policy", studies.train_run, dict(
-            task=task_class("rotation"), make_env=make_env,
-            model_factory=SimModelFactory(), train=replace(cfg.train, progress=False),
-            n_agents=cfg.train_n_agents, env_options={"max_steps": cfg.train_episode_length},
-            eval_episodes=1, eval_steps=cfg.max_steps, eval_envs=1))
-        (row,) = run_study([spec], cfg.study_dir, replace(cfg.sweep, workers=min(cfg.sweep.workers, 1)))
-        if row["status"] != "ok":
-            raise RuntimeError(f"training the policy failed: {row['error']}")
-        run = cfg.study_dir / "policy"
+    run = studies.policy_run(cfg.study_dir, cfg.run, task=task_class("rotation"), make_env=make_env,
+                             model_factory=SimModelFactory(), train=cfg.train,
+                             n_agents=cfg.train_n_agents, episode_length=cfg.train_episode_length,
+                             eval_steps=cfg.max_steps,
+                             sweep=replace(cfg.sweep, workers=min(cfg.sweep.workers, 1)))
     policy, options = load_run(run, expect={"task": "rotation"})
     options = {**options, "max_steps": cfg.max_steps}
     options.pop("task")
@@ -142,8 +136,7 @@ def main(args: list[str] | None = None) -> list[dict]:
               f"+- {r['normalised_std']:.2f}, net {r['net_normalised']:.3f}, above random "
               f"{r.get('above_random', float('nan')):.3f}, changed actions {r['action_changed']:.3f}, "
               f"touching {r['touch_fraction']:.2f}, rod distance {r['rod_distance']:.1f} um")
-    print(f"{cfg.study_dir}/robustness.csv" + (f", {png}" if png else " (no PNG: pip install "
-                                                "'swarm-rl[plots]')"))
+    print(studies.outputs_line(cfg.study_dir / "robustness.csv", png))
     return rows
 
 

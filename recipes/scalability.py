@@ -13,7 +13,7 @@ N) into the study directory. Wiring only: ``swarm_rl.studies``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -91,23 +91,14 @@ def main(args: list[str] | None = None) -> list[dict]:
     from swarm_rl.envs import make_env
     from swarm_rl.envs.model import SimModelFactory
     from swarm_rl.envs.tasks import task_class
-    from swarm_rl.sweep import RunSpec, run_study, write_rows
+    from swarm_rl.sweep import write_rows
     from swarm_rl.training import seed_everything
 
-    def spec(name: str, n: int) -> RunSpec:
-        return RunSpec(name, studies.train_run, dict(
-            task=task_class("rotation"), make_env=make_env,
-            model_factory=SimModelFactory(), train=replace(cfg.train, progress=False),
-            n_agents=n, env_options={"max_steps": cfg.train_episode_length}, eval_episodes=1,
-            eval_steps=cfg.max_steps, eval_envs=1))
-
-    specs = [] if cfg.run is not None else [spec("policy", cfg.train_n_agents)]
-    if cfg.retrain:
-        specs += [spec(f"retrained-n{n}", n) for n in cfg.sizes if n != cfg.train_n_agents]
-    failed = [r for r in run_study(specs, cfg.study_dir, cfg.sweep) if r["status"] != "ok"] if specs else []
-    if any(r["name"] == "policy" for r in failed):
-        raise RuntimeError(f"training the policy failed: {failed[0]['error']}")
-    run = cfg.run or cfg.study_dir / "policy"
+    retrain = [n for n in cfg.sizes if n != cfg.train_n_agents] if cfg.retrain else []
+    run = studies.policy_run(cfg.study_dir, cfg.run, task=task_class("rotation"), make_env=make_env,
+                             model_factory=SimModelFactory(), train=cfg.train,
+                             n_agents=cfg.train_n_agents, episode_length=cfg.train_episode_length,
+                             eval_steps=cfg.max_steps, sweep=cfg.sweep, retrain=retrain)
     policy, options = load_run(run, expect={"task": "rotation"})
     options = {k: v for k, v in options.items() if k not in ("task", "n_agents")}
     options["max_steps"] = cfg.max_steps
@@ -159,8 +150,7 @@ def main(args: list[str] | None = None) -> list[dict]:
         print(f"N={r['n_agents']}{' (retrained)' if r['retrained'] else ''}: |omega| "
               f"{r['abs_omega_mean']:.4g} -> {r['normalised']:.3f}, touching {r['touching']:.1f} "
               f"robots")
-    print(f"{cfg.study_dir}/scalability.csv" + (f", {png}" if png else " (no PNG: pip install "
-                                                 "'swarm-rl[plots]')"))
+    print(studies.outputs_line(cfg.study_dir / "scalability.csv", png))
     return rows + retrained
 
 

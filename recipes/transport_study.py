@@ -14,7 +14,7 @@ PNGs (``plots`` extra) and tb/ (``transport/*``) into the study directory. Wirin
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
@@ -103,23 +103,14 @@ def main(args: list[str] | None = None) -> dict:
     from swarm_rl.envs.model import SimModelFactory
     from swarm_rl.envs.tasks import task_class
     from swarm_rl.evaluation import evaluate
-    from swarm_rl.sweep import RunSpec, run_study, write_rows
+    from swarm_rl.sweep import write_rows
     from swarm_rl.training import seed_everything
 
-    def spec(name: str, n: int) -> RunSpec:
-        return RunSpec(name, studies.train_run, dict(
-            task=task_class("transport"), make_env=make_env,
-            model_factory=SimModelFactory(), train=replace(cfg.train, progress=False),
-            n_agents=n, env_options={"max_steps": cfg.train_episode_length}, eval_episodes=1,
-            eval_steps=cfg.max_steps, eval_envs=1))
-
-    specs = [] if cfg.run is not None else [spec("policy", cfg.train_n_agents)]
-    if cfg.retrain:
-        specs += [spec(f"retrained-n{n}", n) for n in cfg.sizes]
-    rows = run_study(specs, cfg.study_dir, cfg.sweep) if specs else []
-    if any(r["name"] == "policy" and r["status"] != "ok" for r in rows):
-        raise RuntimeError(f"training the policy failed: {rows[0]['error']}")
-    run = cfg.run or cfg.study_dir / "policy"
+    run = studies.policy_run(cfg.study_dir, cfg.run, task=task_class("transport"), make_env=make_env,
+                             model_factory=SimModelFactory(), train=cfg.train,
+                             n_agents=cfg.train_n_agents, episode_length=cfg.train_episode_length,
+                             eval_steps=cfg.max_steps, sweep=cfg.sweep,
+                             retrain=cfg.sizes if cfg.retrain else ())
     policy, options = load_run(run, expect={"task": "transport"})
     options = {k: v for k, v in options.items() if k not in ("task", "n_agents")}
 
@@ -191,8 +182,7 @@ def main(args: list[str] | None = None) -> dict:
         print(f"{r['start']}: success {r['success_rate']:.2f}; median angle difference "
               f"{r['median_angle_far_deg']:.1f} deg beyond {cfg.near_um:g} um, "
               f"{r['median_angle_near_deg']:.1f} deg within")
-    print(f"{cfg.study_dir}/success_vs_size.csv" + (f", {png}" if png else " (no PNG: pip install "
-                                                    "'swarm-rl[plots]')"))
+    print(studies.outputs_line(cfg.study_dir / "success_vs_size.csv", png))
     return {"size": size_rows, "budget": budget_rows, "strategy": strategy_rows}
 
 

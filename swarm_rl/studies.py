@@ -25,11 +25,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from swarm_rl import keys as K
 
-__all__ = ["train_run", "episode_curve", "curve_milestones", "rod_position_profile",
+__all__ = ["train_run", "policy_run", "episode_curve", "curve_milestones", "rod_position_profile",
            "malfunction_sweep", "size_sweep", "fixed_start_rollouts", "density_map",
            "success_within", "collinear_start", "spread", "group_spread", "read_curve",
            "mean_curve", "plot_lines", "plot_density",
-           "log_study_scalars"]
+           "log_study_scalars", "outputs_line"]
 
 
 # ------------------------------------------------------------------------------ training runs
@@ -91,6 +91,36 @@ def train_run(run_dir: Path, *, task, make_env: Callable, train, reward: str = "
         write_video(episode.frames, Path(run_dir) / "video.mp4", fps=10)
         out["video_frames"] = len(episode.frames)
     return out
+
+
+def policy_run(study_dir: str | os.PathLike, run: str | os.PathLike | None, *, task,
+               make_env: Callable, model_factory: Callable | None, train, n_agents: int,
+               episode_length: int, eval_steps: int, sweep, retrain: Sequence[int] = ()) -> Path:
+    """The run directory of a study's policy: ``run`` if given, else one trained by ``train_run``
+    at ``n_agents`` robots into ``<study_dir>/policy`` (resumed if it exists), through
+    ``swarm_rl.sweep.run_study`` with ``sweep`` (a ``SweepConfig``).
+
+    ``retrain``: swarm sizes at which a policy is also trained, into ``retrained-n<N>``, in the
+    same sweep (their failures are left to the caller, which skips runs without a checkpoint).
+    ``episode_length``: actions per training episode; ``eval_steps``: actions of the one
+    evaluation episode after each training. Raises RuntimeError if training the policy failed.
+    """
+    from swarm_rl.sweep import RunSpec, run_study
+
+    def spec(name: str, n: int) -> RunSpec:
+        return RunSpec(name, train_run, dict(
+            task=task, make_env=make_env, model_factory=model_factory,
+            train=dataclasses.replace(train, progress=False), n_agents=n,
+            env_options={"max_steps": episode_length}, eval_episodes=1, eval_steps=eval_steps,
+            eval_envs=1))
+
+    specs = ([] if run is not None else [spec("policy", n_agents)])
+    specs += [spec(f"retrained-n{n}", n) for n in retrain]
+    rows = run_study(specs, study_dir, sweep) if specs else []
+    failed = [r for r in rows if r["name"] == "policy" and r["status"] != "ok"]
+    if failed:
+        raise RuntimeError(f"training the policy failed: {failed[0]['error']}")
+    return Path(run) if run is not None else Path(study_dir) / "policy"
 
 
 def episode_curve(history: Sequence[Mapping[str, float]], metric: str, episode_length: int,
@@ -443,3 +473,8 @@ def log_study_scalars(study_dir: str | os.PathLike, tag: str, points: Sequence[t
             logger.scalars(tag.rsplit("/", 1)[0], {tag.rsplit("/", 1)[-1]: value}, int(step))
     finally:
         logger.close()
+
+
+def outputs_line(csv_path: str | os.PathLike, png: Path | None) -> str:
+    """The line a study recipe prints last: its main CSV and its PNG, or how to get the PNG."""
+    return f"{csv_path}" + (f", {png}" if png else " (no PNG: pip install 'swarm-rl[plots]')")

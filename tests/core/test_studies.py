@@ -100,3 +100,52 @@ def test_group_spread_and_mean_curve():
     assert (a["x_mean"], a["x_std"], a["x_n"], b["x_n"], b["runs"]) == (2.0, math.sqrt(2), 2, 1, 2)
     ep, mean, std = studies.mean_curve([[1.0, 2.0, 3.0], [3.0, 4.0]])
     assert list(ep) == [0, 1] and list(mean) == [2.0, 3.0] and list(std) == [math.sqrt(2)] * 2
+
+
+class _UntrainableTask:
+    """A task whose training fails at once (its training defaults raise): no env is built."""
+
+    name = "rotation"
+
+    @staticmethod
+    def training_defaults(reward):
+        raise ValueError(f"no training defaults for {reward!r}")
+
+
+def _policy_run(tmp_path, run, retrain=()):
+    from swarm_rl.config import TrainConfig
+    from swarm_rl.sweep import SweepConfig
+
+    def no_env(*args, **kwargs):
+        raise AssertionError("policy_run built an env")
+
+    return studies.policy_run(tmp_path / "study", run, task=_UntrainableTask, make_env=no_env,
+                              model_factory=None, train=TrainConfig(), n_agents=4, episode_length=5,
+                              eval_steps=5, sweep=SweepConfig(workers=0, max_attempts=1),
+                              retrain=retrain)
+
+
+def test_policy_run_uses_a_given_run_and_trains_nothing(tmp_path):
+    assert _policy_run(tmp_path, tmp_path / "given") == tmp_path / "given"
+    assert not (tmp_path / "study").exists()
+
+
+def test_policy_run_trains_into_the_study_dir_and_reports_a_failed_training(tmp_path):
+    with pytest.raises(RuntimeError, match="training the policy failed.*no training defaults"):
+        _policy_run(tmp_path, None)
+    assert (tmp_path / "study" / "runs.csv").exists()
+
+
+def test_policy_run_leaves_failed_retrainings_to_the_caller(tmp_path):
+    import csv
+
+    assert _policy_run(tmp_path, tmp_path / "given", retrain=(4, 8)) == tmp_path / "given"
+    with open(tmp_path / "study" / "runs.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["name"], r["status"]) for r in rows] == [("retrained-n4", "failed"),
+                                                        ("retrained-n8", "failed")]
+
+
+def test_outputs_line_names_the_png_or_how_to_get_it(tmp_path):
+    assert studies.outputs_line(tmp_path / "a.csv", tmp_path / "a.png") == f"{tmp_path}/a.csv, {tmp_path}/a.png"
+    assert studies.outputs_line("a.csv", None) == "a.csv (no PNG: pip install 'swarm-rl[plots]')"

@@ -1,9 +1,7 @@
 """Each recipe end to end with a tiny budget, on the real env: files, resume, load_run, errors."""
 
 import dataclasses
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,17 +11,6 @@ from tensordict import TensorDict
 import swarm_rl
 from swarm_rl import checkpoint as ckpt
 
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-
-
-def _recipe(name):
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
-
-
 # 6 robots, 2 envs, updates every 5 actions, 4 updates, 2 evaluation episodes of 10 actions.
 TINY = ["--n-agents", "6", "--num-envs", "2", "--steps-per-batch", "5", "--total-steps", "40",
         "--final-eval-episodes", "2", "--final-eval-steps", "10", "--final-eval-envs", "2",
@@ -32,10 +19,10 @@ TINY = ["--n-agents", "6", "--num-envs", "2", "--steps-per-batch", "5", "--total
 
 
 @pytest.fixture(scope="module")
-def rotation_run(tmp_path_factory):
+def rotation_run(recipe, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("rotation") / "run"
-    summary = _recipe("rotation").main(["quick", *TINY, "--episode-length", "8",
-                                        "--run-dir", str(run_dir)])
+    summary = recipe("rotation").main(["quick", *TINY, "--episode-length", "8",
+                                       "--run-dir", str(run_dir)])
     return run_dir, summary
 
 
@@ -70,70 +57,70 @@ def test_load_run_round_trips(rotation_run):
         swarm_rl.load_run(run_dir, expect={"obs_dim": 30})
 
 
-def test_resumed_run_continues_its_counters(rotation_run, tmp_path):
+def test_resumed_run_continues_its_counters(recipe, rotation_run, tmp_path):
     import shutil
 
     run_dir = tmp_path / "run"
     shutil.copytree(rotation_run[0], run_dir)
     args = ["quick", *TINY, "--episode-length", "8", "--run-dir", str(run_dir)]
     with pytest.raises(FileExistsError):
-        _recipe("rotation").main(args)
+        recipe("rotation").main(args)
     args[args.index("--total-steps") + 1] = "60"
-    _recipe("rotation").main([*args, "--resume"])
+    recipe("rotation").main([*args, "--resume"])
     counters = ckpt.load_checkpoint(run_dir)["counters"]
     assert (counters["frames"], counters["updates"], counters["restarts"]) == (60, 6, 1)
 
 
-def test_evaluate_recipe_at_another_size_with_malfunctions(rotation_run, tmp_path):
+def test_evaluate_recipe_at_another_size_with_malfunctions(recipe, rotation_run, tmp_path):
     run_dir, _ = rotation_run
     out = tmp_path / "eval-small"
-    summary = _recipe("evaluate").main([str(run_dir), "--episodes", "3", "--max-steps", "5",
-                                        "--n-agents", "4", "--malfunction", "0.5",
-                                        "--num-envs", "2", "--out", str(out)])
+    summary = recipe("evaluate").main([str(run_dir), "--episodes", "3", "--max-steps", "5",
+                                       "--n-agents", "4", "--malfunction", "0.5",
+                                       "--num-envs", "2", "--out", str(out)])
     assert summary["episodes"] == 3 and summary["length"] == 5
     payload = json.loads(Path(f"{out}.json").read_text())
     assert payload["info"]["env_options"]["n_agents"] == 4 and len(payload["episodes"]) == 3
     assert len(Path(f"{out}.csv").read_text().splitlines()) == 4  # header + 3 episodes
 
 
-def test_a_corrupt_checkpoint_fails_cleanly(rotation_run, tmp_path):
+def test_a_corrupt_checkpoint_fails_cleanly(recipe, rotation_run, tmp_path):
     bad = tmp_path / "checkpoint.pt"
     data = (rotation_run[0] / "checkpoint.pt").read_bytes()
     bad.write_bytes(data[: len(data) // 3])
     with pytest.raises(ckpt.CheckpointError, match="truncated or corrupt"):
-        _recipe("evaluate").main([str(bad)])
+        recipe("evaluate").main([str(bad)])
     with pytest.raises(ckpt.CheckpointError, match="truncated or corrupt"):
-        _recipe("rotation").main(["quick", *TINY, "--run-dir", str(tmp_path), "--resume"])
+        recipe("rotation").main(["quick", *TINY, "--run-dir", str(tmp_path), "--resume"])
 
 
-def test_resuming_a_rotation_run_as_transport_is_refused(rotation_run, tmp_path):
+def test_resuming_a_rotation_run_as_transport_is_refused(recipe, rotation_run, tmp_path):
     import shutil
 
     shutil.copytree(rotation_run[0], tmp_path / "run")
     with pytest.raises(ckpt.CheckpointError, match="task='rotation'.*task='transport'"):
-        _recipe("transport").main(["quick", *TINY, "--run-dir", str(tmp_path / "run"), "--resume"])
+        recipe("transport").main(["quick", *TINY, "--run-dir", str(tmp_path / "run"), "--resume"])
 
 
-def test_transport_recipe_end_to_end(tmp_path):
-    summary = _recipe("transport").main(["quick", *TINY, "--episode-length", "8", "--reward", "team",
-                                         "--algorithm", "mappo", "--run-dir", str(tmp_path)])
+def test_transport_recipe_end_to_end(recipe, tmp_path):
+    summary = recipe("transport").main(["quick", *TINY, "--episode-length", "8", "--reward", "team",
+                                        "--algorithm", "mappo", "--run-dir", str(tmp_path)])
     assert "success" in summary and "time_to_success" in summary
     assert ckpt.load_checkpoint(tmp_path, expect={"task": "transport", "obs_dim": 30})
 
 
-def test_rotation_with_two_worker_processes(tmp_path):
+def test_rotation_with_two_worker_processes(recipe, tmp_path):
     args = [a for a in TINY]
     args[args.index("--total-steps") + 1] = "20"  # 2 workers x 2 envs x 5 actions = 1 update
-    _recipe("rotation").main(["quick", *args, "--collector", "multisync", "--num-workers", "2",
-                              "--reward", "team", "--run-dir", str(tmp_path)])
+    recipe("rotation").main(["quick", *args, "--collector", "multisync", "--num-workers", "2",
+                             "--reward", "team", "--run-dir", str(tmp_path)])
     assert ckpt.load_checkpoint(tmp_path)["counters"]["frames"] == 20
 
 
 @pytest.mark.parametrize("name, preset, config", [("rotation", "quick", "RotationRecipeConfig"),
                                                   ("transport", "paper", "TransportRecipeConfig"),
                                                   ("evaluate", None, "EvaluateConfig")])
-def test_help_lists_every_setting(name, preset, config, capsys):
-    module = _recipe(name)
+def test_help_lists_every_setting(recipe, name, preset, config, capsys):
+    module = recipe(name)
     with pytest.raises(SystemExit):
         module.main(([preset] if preset else []) + ["--help"])
     text = capsys.readouterr().out.replace("\n", " ").lower()
