@@ -52,14 +52,19 @@ def test_failing_run_is_retried_then_reported_without_losing_the_others(tmp_path
 
 
 def test_spawned_worker_processes_with_retries_and_a_killed_worker(tmp_path):
-    specs = [*_specs(tmp_path / "log", (1, 2)), RunSpec("flaky", sweep_jobs.flaky, {"fail_times": 1}),
-             RunSpec("dies", sweep_jobs.dies_once, {})]
+    # A worker that dies breaks the pool: every run in flight at that moment loses one attempt,
+    # so runs that count their calls are kept out of the study with the dying worker.
+    specs = [*_specs(tmp_path / "log", (1, 2)), RunSpec("dies", sweep_jobs.dies_once, {})]
     rows = {r["name"]: r for r in run_study(specs, tmp_path / "s", SweepConfig(workers=2,
                                                                                 max_attempts=3), log=None)}
     assert all(r["status"] == "ok" for r in rows.values()), rows
-    assert rows["dies"]["calls"] == 2 and rows["flaky"]["calls"] == 2
+    assert rows["dies"]["calls"] == 2
     assert (rows["x=1"]["y"], rows["x=2"]["y"]) == (1, 4)
     assert (tmp_path / "s" / "x=2" / "artifact.txt").read_text() == "2"  # own run directory
+    flaky = run_study([RunSpec("flaky", sweep_jobs.flaky, {"fail_times": 1}),
+                       *_specs(tmp_path / "log2", (3,))],
+                      tmp_path / "f", SweepConfig(workers=2, max_attempts=3), log=None)
+    assert {r["name"]: (r["status"], r.get("calls")) for r in flaky}["flaky"] == ("ok", 2)
 
 
 def test_bad_specs_are_refused(tmp_path):
