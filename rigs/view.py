@@ -29,7 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from swarm_rl.mp4 import Mp4Writer
+from swarm_rl.mp4 import Mp4Writer, as_bgr
 
 __all__ = [
     "COLOURS",
@@ -309,16 +309,8 @@ def draw_overlay(frame, calibration, view_state: ViewState,
 
 def _bgr_copy(frame, name: str, *, copy: bool = True) -> np.ndarray:
     """A grey or BGR uint8 image as BGR (a new array; BGR input as is when not ``copy``)."""
-    if not isinstance(frame, np.ndarray):
-        raise TypeError(f"{name}: expected a numpy array, got {type(frame).__name__}")
-    if frame.dtype != np.uint8:
-        raise TypeError(f"{name}: expected dtype uint8, got {frame.dtype}")
-    if frame.ndim == 2 and frame.size:
-        return cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-    if frame.ndim == 3 and frame.shape[2] == 3 and frame.size:
-        return np.array(frame, order="C", copy=True) if copy else np.ascontiguousarray(frame)
-    raise ValueError(f"{name}: expected a non-empty (H, W) grey or (H, W, 3) BGR image, got shape "
-                     f"{frame.shape}")
+    img = as_bgr(frame, name)
+    return np.array(img, order="C", copy=True) if copy and frame.ndim == 3 else img
 
 
 def _draw_fov(img, calibration, vs: ViewState, s: float):
