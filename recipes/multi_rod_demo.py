@@ -32,15 +32,16 @@ class MultiRodDemoConfig:
 
     run: Annotated[Path, tyro.conf.Positional]
     """Rotation run directory (or its checkpoint.pt)."""
-    backend: Literal["sim", "emulator", "rig"] = "sim"
-    """Where to run: the simulator (the physics engine); the rig emulator (swarm_rl.rigs.emulator:
-    camera frames, tracking, spots); the rig (--rig-config). Emulator and rig run through a RigEnv."""
+    backend: Literal["sim", "emulator", "rig"] = "emulator"
+    """Where to run: the rig emulator (swarm_rl.rigs.emulator: camera frames, tracking, laser spots;
+    the default, as the demo is a rig demo); the simulator (the physics engine, for quick checks);
+    the rig (--rig-config). Emulator and rig run through a RigEnv."""
     directions: tuple[int, ...] = (1, -1, 1)
     """Commanded sense per rod, +1 (CCW) or -1 (CW); their number is the number of rods R."""
     actions: int = 25
     """Actions to run (one action is 10 s on the rig: 25 = the paper's 250 s)."""
     robots_per_rod: int = 30
-    """Robots placed around each rod (sim); ignored when --team-sizes is given."""
+    """Robots placed around each rod (sim and emulator); ignored when --team-sizes is given."""
     team_sizes: tuple[int, ...] | None = None
     """Robots placed around each rod, one number per rod (sim); None: robots-per-rod each."""
     teams: TeamConfig = field(default_factory=TeamConfig)

@@ -61,7 +61,8 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(recipe, tiny_run, tmp_path,
     text = capsys.readouterr().out
     assert text.count("rod ") >= 3 and "commanded -1" in text and "mean |omega|" in text
     with pytest.raises(FileExistsError, match="--overwrite"):
-        recipe("multi_rod_demo").main([str(tiny_run), "--actions", "1", "--out", str(out)])
+        recipe("multi_rod_demo").main([str(tiny_run), "--backend", "sim", "--actions", "1",
+                                       "--out", str(out)])
 
 
 @pytest.mark.slow
@@ -69,7 +70,7 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(recipe, tiny_run, tmp_path,
 def test_two_rods_commanded_opposite_senses_turn_in_opposite_senses(recipe, trained_run, tmp_path, directions):
     # window and dead band scaled to this slow policy (~0.01 rad per action)
     result = recipe("multi_rod_demo").main(
-        [str(trained_run), "--directions", *directions, "--actions", "40", "--robots-per-rod", "25",
+        [str(trained_run), "--backend", "sim", "--directions", *directions, "--actions", "40", "--robots-per-rod", "25",
          "--sense.window", "4", "--sense.threshold-rad", "0.03", "--seed", "2", "--no-video",
          "--out", str(tmp_path / "demo")])
     turned = np.array([rod.turned_rad for rod in result.rods])
