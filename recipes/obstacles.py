@@ -12,20 +12,19 @@ into the study directory. Wiring only: ``swarm_rl.studies``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import tyro
 
-from swarm_rl.sweep import SweepConfig
-from swarm_rl.config import PPOConfig, TrainConfig
+from swarm_rl.config import ROTATION_STUDY_TRAIN, TRANSPORT_DEFAULT_TRAIN, TrainingStudyConfig
 
 Layout = Literal["random", "wall", "wall_close", "target_inside_tube", "target_across_tube"]
 
 
 @dataclass(frozen=True)
-class ObstaclesConfig:
+class ObstaclesConfig(TrainingStudyConfig):
     """Rotation and transport with obstacles."""
 
     tasks: tuple[Literal["rotation", "transport"], ...] = ("rotation", "transport")
@@ -37,57 +36,36 @@ class ObstaclesConfig:
     """Obstacles of the transport task (the authors' transport_with_obstacles: seven points)."""
     obstacle_vision: bool = True
     """Robots perceive obstacles (the paper's Fig. S14; the authors' shipped configs had it off)."""
-    seeds: tuple[int, ...] = (0, 1, 2)
-    """Training seeds per task."""
-    n_agents: int = 30
-    """Swarm size N."""
     rotation_episode_length: int = 370
     """Actions per rotation training episode."""
     transport_episode_length: int = 1000
     """Maximum actions per transport training episode."""
     transport_total_steps: int | None = None
     """Training budget of transport (env steps); None = the same as rotation's total_steps."""
-    final_eval_episodes: int = 10
-    """Evaluation episodes after training."""
-    final_eval_steps: int = 1000
-    """Actions per evaluation episode (transport: the success bound)."""
-    final_eval_envs: int = 5
-    """Envs simulated together in evaluation."""
     video_steps: int = 400
     """Actions of the video episode of each run (0 = no video)."""
     study_dir: Path = Path("runs/studies/obstacles")
     """Study directory."""
-    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
-    """Training of each run (counterfactual credit; flags without prefix; --seed: see --seeds)."""
-    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
-    """Parallel workers or Ray (flags without a prefix)."""
+
+    _COUNTS = (*TrainingStudyConfig._COUNTS, "rotation_episode_length", "transport_episode_length")
 
     def __post_init__(self) -> None:
-        if not self.tasks or not self.seeds:
-            raise ValueError(f"tasks and seeds must not be empty, got {self.tasks}, {self.seeds}")
-        for name in ("n_agents", "rotation_episode_length", "transport_episode_length",
-                     "final_eval_episodes", "final_eval_steps", "final_eval_envs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.tasks:
+            raise ValueError("tasks must not be empty")
         if self.video_steps < 0:
             raise ValueError(f"video_steps must be >= 0, got {self.video_steps}")
+        super().__post_init__()
 
 
 PRESETS = {
     "quick": ("Smoke test: 6 robots, both tasks, one seed, 80 actions each, a 10-action video.",
-              ObstaclesConfig(seeds=(0,), n_agents=6, rotation_episode_length=20,
-                              transport_episode_length=20, final_eval_episodes=2,
-                              final_eval_steps=20, final_eval_envs=2, video_steps=10,
-                              study_dir=Path("runs/studies/obstacles-quick"),
-                              train=TrainConfig(num_envs=2, steps_per_batch=10, total_steps=80,
-                                                checkpoint_every=0, histogram_every=0,
-                                                ppo=PPOConfig()))),
+              ObstaclesConfig.quick("obstacles", n_agents=6, rotation_episode_length=20,
+                                    transport_episode_length=20, final_eval_steps=20,
+                                    video_steps=10)),
     "paper": ("The study: 30 robots, rotation (100 x 370 actions) and transport (200 000 "
               "actions) with perceived obstacles, 3 seeds each, 10 evaluation episodes.",
-              ObstaclesConfig(transport_total_steps=200_000,
-                              train=TrainConfig(num_envs=4, steps_per_batch=15, total_steps=37_000,
-                                                checkpoint_every=20, histogram_every=10,
-                                                ppo=PPOConfig()))),
+              ObstaclesConfig(transport_total_steps=TRANSPORT_DEFAULT_TRAIN.total_steps,
+                              train=ROTATION_STUDY_TRAIN)),
 }
 
 

@@ -14,38 +14,27 @@ curves). Rerunning resumes: finished trainings are skipped. Wiring only: ``swarm
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import tyro
 
-from swarm_rl.sweep import SweepConfig
-from swarm_rl.config import PPOConfig, TrainConfig
+from swarm_rl.config import QUICK_STUDY_TRAIN, ROTATION_STUDY_TRAIN, TrainingStudyConfig
 
 Reward = Literal["counterfactual", "team", "torque"]
 
 
 @dataclass(frozen=True)
-class RewardComparisonConfig:
+class RewardComparisonConfig(TrainingStudyConfig):
     """Rotation with each reward scheme and seed; learning curves of rod |omega| per episode."""
 
     rewards: tuple[Reward, ...] = ("counterfactual", "team", "torque")
     """Reward schemes to compare."""
-    seeds: tuple[int, ...] = (0, 1, 2)
-    """Training seeds per reward (the same for every reward)."""
-    n_agents: int = 30
-    """Swarm size N."""
     episode_length: int = 370
     """Actions per training episode (the paper: 370)."""
     credit_substeps: int | None = None
     """Substeps of the counterfactual re-simulation model; None = the exact physics."""
-    final_eval_episodes: int = 10
-    """Evaluation after training: episodes (the paper: 10)."""
-    final_eval_steps: int = 1000
-    """Evaluation after training: actions per episode (the paper: 1000)."""
-    final_eval_envs: int = 5
-    """Envs simulated together in evaluation and in the position profile."""
     profile_steps: int = 200
     """Actions of the robot-position profile along the rod after training (0 = none): shows
     whether a strategy is the two-ended one or biased."""
@@ -53,36 +42,25 @@ class RewardComparisonConfig:
     """Onset: the first episode at which the 3-episode mean reaches this fraction of final."""
     study_dir: Path = Path("runs/studies/reward_comparison")
     """Study directory (one run directory per training inside)."""
-    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
-    """Training of each run (flags without a prefix; --seed is replaced by --seeds)."""
-    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
-    """Parallel workers or Ray (flags without a prefix)."""
+
+    _COUNTS = (*TrainingStudyConfig._COUNTS, "episode_length")
 
     def __post_init__(self) -> None:
-        if not self.rewards or not self.seeds:
-            raise ValueError(f"rewards and seeds must not be empty, got {self.rewards}, {self.seeds}")
-        for name in ("n_agents", "episode_length", "final_eval_episodes", "final_eval_steps",
-                     "final_eval_envs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.rewards:
+            raise ValueError("rewards must not be empty")
         if not 0 < self.onset_fraction < 1:
             raise ValueError(f"onset_fraction must be in (0, 1), got {self.onset_fraction}")
+        super().__post_init__()
 
 
 PRESETS = {
     "quick": ("Smoke test: 8 robots, 3 rewards x 1 seed, 240 actions each (about a minute).",
-              RewardComparisonConfig(seeds=(0,), n_agents=8, episode_length=20,
-                                     final_eval_episodes=2, final_eval_steps=50,
-                                     final_eval_envs=2, profile_steps=20,
-                                     study_dir=Path("runs/studies/reward_comparison-quick"),
-                                     train=TrainConfig(num_envs=2, steps_per_batch=10,
-                                                       total_steps=240, checkpoint_every=0,
-                                                       histogram_every=0, ppo=PPOConfig()))),
+              RewardComparisonConfig.quick("reward_comparison", n_agents=8, episode_length=20,
+                                           final_eval_steps=50, profile_steps=20,
+                                           train=replace(QUICK_STUDY_TRAIN, total_steps=240))),
     "paper": ("The study: 30 robots, 3 rewards x 3 seeds, each the default rotation preset's "
               "100 episodes x 370 actions, evaluated on 10 x 1000 actions.",
-              RewardComparisonConfig(train=TrainConfig(num_envs=4, steps_per_batch=15,
-                                                       total_steps=37_000, checkpoint_every=20,
-                                                       histogram_every=10, ppo=PPOConfig()))),
+              RewardComparisonConfig(train=ROTATION_STUDY_TRAIN)),
 }
 
 

@@ -14,72 +14,43 @@ into the study directory. Wiring only: ``swarm_rl.studies``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import tyro
 
-from swarm_rl.sweep import SweepConfig
-from swarm_rl.config import PPOConfig, TrainConfig
+from swarm_rl.config import ROTATION_STUDY_TRAIN, PolicyStudyConfig
 
 PAPER = ((0.0, 0.2, 0.5, 0.7, 1.0), (1.0, 1.0, 0.3, 0.0, 0.0))
 """The paper's normalised performance against the malfunction fraction (MODEL.md §12.5)."""
 
 
 @dataclass(frozen=True)
-class RobustnessConfig:
+class RobustnessConfig(PolicyStudyConfig):
     """A trained rotation policy under malfunctions."""
 
-    run: Path | None = None
-    """Run directory of a trained rotation policy; None = train one into <study dir>/policy
-    with the settings below (resumed if it exists)."""
     fractions: tuple[float, ...] = tuple(round(0.1 * i, 1) for i in range(11))
     """Malfunction fractions p (each in [0, 1]); results are normalised to p = 0 (or the first)."""
-    episodes: int = 10
-    """Evaluation episodes per fraction (the paper: 10)."""
-    max_steps: int = 1000
-    """Actions per evaluation episode (the paper: 1000)."""
-    eval_envs: int = 5
-    """Envs simulated together."""
     n_agents: int | None = None
     """Swarm size of the evaluation; None = the training size."""
-    eval_seed: int = 0
-    """Seed of the evaluation envs, of the malfunctions and of the policy's action sampling."""
     physics: Literal["reference", "experiment"] | None = None
     """Physics preset of the evaluation; None = the one the policy was trained with."""
     study_dir: Path = Path("runs/studies/robustness")
     """Study directory."""
-    train_n_agents: int = 30
-    """Swarm size of the policy trained when no run is given."""
-    train_episode_length: int = 370
-    """Actions per training episode of that policy."""
-    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
-    """Training of the policy when no run is given (counterfactual credit; flags without prefix)."""
-    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
-    """Where that training runs (a local worker or Ray)."""
 
     def __post_init__(self) -> None:
         if not self.fractions or not all(0.0 <= p <= 1.0 for p in self.fractions):
             raise ValueError(f"fractions must be values in [0, 1], got {self.fractions}")
-        for name in ("episodes", "max_steps", "eval_envs", "train_n_agents", "train_episode_length"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        super().__post_init__()
 
 
 PRESETS = {
     "quick": ("Smoke test: a tiny policy, 3 fractions, 2 short episodes each.",
-              RobustnessConfig(fractions=(0.0, 0.5, 1.0), episodes=2, max_steps=30, eval_envs=2,
-                               study_dir=Path("runs/studies/robustness-quick"), train_n_agents=8,
-                               train_episode_length=20,
-                               train=TrainConfig(num_envs=2, steps_per_batch=10, total_steps=80,
-                                                 checkpoint_every=0, histogram_every=0,
-                                                 ppo=PPOConfig()))),
+              RobustnessConfig.quick("robustness", fractions=(0.0, 0.5, 1.0), train_n_agents=8)),
     "paper": ("The study: fractions 0 to 1 in steps of 0.1, 10 episodes of 1000 actions each, of "
               "a policy of the default rotation preset (trained first unless --run is given).",
-              RobustnessConfig(train=TrainConfig(num_envs=4, steps_per_batch=15, total_steps=37_000,
-                                                 checkpoint_every=20, histogram_every=10,
-                                                 ppo=PPOConfig()))),
+              RobustnessConfig(train=ROTATION_STUDY_TRAIN)),
 }
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 # Only the torch-free configs before parsing, so that --help stays fast.
-from swarm_rl.config import PPOConfig, RecipeConfig, TrainConfig, recipe_cli
+from swarm_rl.config import ROTATION_DEFAULT_TRAIN, PPOConfig, RecipeConfig, TrainConfig, recipe_main
 
 
 @dataclass(frozen=True)
@@ -66,10 +66,7 @@ PRESETS = {
                                                checkpoint_every=20, histogram_every=10,
                                                render_every=40, ppo=PPOConfig()))),
     "default": ("The learning target's setup: 30 robots, 100 episodes of 370 actions, tuned PPO.",
-                RotationRecipeConfig(train=TrainConfig(num_envs=4, steps_per_batch=15,
-                                                 total_steps=37_000, checkpoint_every=20,
-                                                 histogram_every=10, render_every=50,
-                                                 ppo=PPOConfig()))),
+                RotationRecipeConfig(train=ROTATION_DEFAULT_TRAIN)),
     "paper": ("The authors' settings: 30 robots, one env, updates every 60 actions, their PPO.",
               RotationRecipeConfig(train=TrainConfig(num_envs=1, steps_per_batch=60, total_steps=37_000,
                                                checkpoint_every=12, histogram_every=6,
@@ -104,10 +101,7 @@ def run(cfg: RotationRecipeConfig) -> dict:
                               model_factory=SimModelFactory(cfg.credit_substeps))
 
 
-def main(args: list[str] | None = None) -> dict:
-    """Parse the CLI (a preset name, then overrides), train, evaluate; returns the eval summary."""
-    return recipe_cli(PRESETS, "rotation.py", run, args)
-
+main = recipe_main(PRESETS, "rotation.py", run)  # train, then evaluate; returns the eval summary
 
 if __name__ == "__main__":
-    recipe_cli(PRESETS, "rotation.py", run, exit_on_error=True)
+    main(exit_on_error=True)

@@ -13,14 +13,13 @@ N) into the study directory. Wiring only: ``swarm_rl.studies``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import tyro
 
-from swarm_rl.sweep import SweepConfig
-from swarm_rl.config import PPOConfig, TrainConfig
+from swarm_rl.config import ROTATION_STUDY_TRAIN, PolicyStudyConfig
 
 PAPER = ((9, 20, 35), (0.5, 1.0, 1.0))
 """The paper's normalised performance against N where it gives numbers (MODEL.md §12.6: trained
@@ -29,58 +28,32 @@ training size it only says "decreases")."""
 
 
 @dataclass(frozen=True)
-class ScalabilityConfig:
+class ScalabilityConfig(PolicyStudyConfig):
     """A trained rotation policy at other swarm sizes."""
 
-    run: Path | None = None
-    """Run directory of a trained rotation policy; None = train one at train_n_agents into
-    <study dir>/policy (resumed if it exists)."""
     sizes: tuple[int, ...] = (5, 9, 15, 20, 30, 45, 60, 100, 200)
     """Evaluation swarm sizes N."""
     retrain: bool = False
     """Also train a policy at each size (a sweep: local workers or Ray) and evaluate it there."""
-    episodes: int = 10
-    """Evaluation episodes per size (the paper: 10)."""
-    max_steps: int = 1000
-    """Actions per evaluation episode."""
-    eval_envs: int = 5
-    """Envs simulated together."""
-    eval_seed: int = 0
-    """Seed of the evaluation envs and of the policy's action sampling."""
     physics: Literal["reference", "experiment"] | None = None
     """Physics preset of the evaluation; None = the one the policy was trained with."""
     study_dir: Path = Path("runs/studies/scalability")
     """Study directory."""
     train_n_agents: int = 30
     """Training size of the policy trained when no run is given (and the normalisation size)."""
-    train_episode_length: int = 370
-    """Actions per training episode."""
-    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
-    """Training (counterfactual credit) of the policy / the retrained ones (flags without prefix)."""
-    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
-    """Where the trainings run (local workers or Ray)."""
 
     def __post_init__(self) -> None:
         if not self.sizes or not all(isinstance(n, int) and 1 <= n <= 1000 for n in self.sizes):
             raise ValueError(f"sizes must be ints in [1, 1000], got {self.sizes}")
-        for name in ("episodes", "max_steps", "eval_envs", "train_n_agents", "train_episode_length"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        super().__post_init__()
 
 
 PRESETS = {
     "quick": ("Smoke test: a tiny policy trained at 6, evaluated at 3, 6 and 12 robots.",
-              ScalabilityConfig(sizes=(3, 6, 12), episodes=2, max_steps=30, eval_envs=2,
-                                study_dir=Path("runs/studies/scalability-quick"), train_n_agents=6,
-                                train_episode_length=20,
-                                train=TrainConfig(num_envs=2, steps_per_batch=10, total_steps=80,
-                                                  checkpoint_every=0, histogram_every=0,
-                                                  ppo=PPOConfig()))),
+              ScalabilityConfig.quick("scalability", sizes=(3, 6, 12), train_n_agents=6)),
     "paper": ("The study: sizes 5-200, 10 episodes of 1000 actions, a policy of the default "
               "rotation preset at 30 robots (trained first unless --run is given).",
-              ScalabilityConfig(train=TrainConfig(num_envs=4, steps_per_batch=15, total_steps=37_000,
-                                                  checkpoint_every=20, histogram_every=10,
-                                                  ppo=PPOConfig()))),
+              ScalabilityConfig(train=ROTATION_STUDY_TRAIN)),
 }
 
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 # Only the torch-free configs before parsing, so that --help stays fast.
-from swarm_rl.config import PPOConfig, RecipeConfig, TrainConfig, recipe_cli
+from swarm_rl.config import (TRANSPORT_DEFAULT_TRAIN, PPOConfig, RecipeConfig, TrainConfig,
+                             recipe_main)
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,7 @@ class TransportRecipeConfig(RecipeConfig):
 REPORT = ("success", "time_to_success", "length", "rod_distance", "touch_fraction")
 """The eval metrics the recipe prints."""
 
-_PPO = PPOConfig(gamma=0.995)  # longer episodes than rotation's
+_PPO = TRANSPORT_DEFAULT_TRAIN.ppo  # gamma 0.995: longer episodes than rotation's
 PRESETS = {
     "quick": ("A few minutes on 2 cores: 20 robots, short episodes; shows the rod approaching "
               "the target (rollout/performance), not yet a high success rate.",
@@ -55,10 +56,7 @@ PRESETS = {
                                                 ppo=_PPO))),
     "default": ("The learning target's setup: 30 robots, tuned PPO, 200 episodes of up to 1000 "
                 "actions.",
-                TransportRecipeConfig(train=TrainConfig(num_envs=4, steps_per_batch=15,
-                                                  total_steps=200_000, checkpoint_every=20,
-                                                  histogram_every=20, render_every=100,
-                                                  key_metric="success_rate", ppo=_PPO))),
+                TransportRecipeConfig(train=TRANSPORT_DEFAULT_TRAIN)),
     "paper": ("The authors' settings: 30 robots, one env, updates every 60 actions, their PPO, "
               "200 training episodes of about 1000 actions.",
               TransportRecipeConfig(train=TrainConfig(num_envs=1, steps_per_batch=60,
@@ -79,10 +77,7 @@ def run(cfg: TransportRecipeConfig) -> dict:
                               model_factory=SimModelFactory(cfg.credit_substeps))
 
 
-def main(args: list[str] | None = None) -> dict:
-    """Parse the CLI (a preset name, then overrides), train, evaluate; returns the eval summary."""
-    return recipe_cli(PRESETS, "transport.py", run, args)
-
+main = recipe_main(PRESETS, "transport.py", run)  # train, then evaluate; returns the eval summary
 
 if __name__ == "__main__":
-    recipe_cli(PRESETS, "transport.py", run, exit_on_error=True)
+    main(exit_on_error=True)

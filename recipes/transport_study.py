@@ -14,24 +14,19 @@ PNGs (``plots`` extra) and tb/ (``transport/*``) into the study directory. Wirin
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated
 
 import numpy as np
 import tyro
 
-from swarm_rl.sweep import SweepConfig
-from swarm_rl.config import PPOConfig, TrainConfig
+from swarm_rl.config import QUICK_STUDY_TRAIN, TRANSPORT_DEFAULT_TRAIN, PolicyStudyConfig
 
 
 @dataclass(frozen=True)
-class TransportStudyConfig:
+class TransportStudyConfig(PolicyStudyConfig):
     """A trained transport policy: success against N and budget; the strategy's density map."""
 
-    run: Path | None = None
-    """Run directory of a trained transport policy; None = train one at train_n_agents into
-    <study dir>/policy (resumed if it exists)."""
     sizes: tuple[int, ...] = (25, 35, 55)
     """Swarm sizes of the success-rate evaluation (the paper's Fig. S13)."""
     retrain: bool = False
@@ -55,43 +50,29 @@ class TransportStudyConfig:
     about 25 um from the target centre)."""
     study_dir: Path = Path("runs/studies/transport")
     """Study directory."""
-    train_n_agents: int = 30
-    """Training size of the policy trained when no run is given."""
     train_episode_length: int = 1000
     """Maximum actions per training episode."""
-    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
-    """Training (counterfactual credit) of the policy / the retrained ones (flags without prefix)."""
-    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
-    """Where the trainings run (local workers or Ray)."""
+
+    _COUNTS = (*PolicyStudyConfig._COUNTS, "density_episodes", "density_max_steps")
 
     def __post_init__(self) -> None:
         if not self.sizes or not self.budgets:
             raise ValueError(f"sizes and budgets must not be empty, got {self.sizes}, {self.budgets}")
         if max(self.budgets) > self.max_steps:
             raise ValueError(f"every budget must be <= max_steps={self.max_steps}, got {self.budgets}")
-        for name in ("episodes", "max_steps", "density_episodes", "density_max_steps", "eval_envs",
-                     "train_n_agents", "train_episode_length"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        super().__post_init__()
 
 
-_PPO = PPOConfig(gamma=0.995)  # the transport recipe's
 PRESETS = {
     "quick": ("Smoke test: a tiny policy, 2 sizes, few short episodes.",
-              TransportStudyConfig(sizes=(4, 8), budgets=(10, 20), episodes=2, max_steps=20,
-                                   density_episodes=2, density_max_steps=10, eval_envs=2,
-                                   study_dir=Path("runs/studies/transport-quick"), train_n_agents=6,
-                                   train_episode_length=20,
-                                   train=TrainConfig(num_envs=2, steps_per_batch=10, total_steps=80,
-                                                     checkpoint_every=0, histogram_every=0,
-                                                     key_metric="performance", ppo=_PPO))),
+              TransportStudyConfig.quick("transport", sizes=(4, 8), budgets=(10, 20), max_steps=20,
+                                         density_episodes=2, density_max_steps=10, train_n_agents=6,
+                                         train=replace(QUICK_STUDY_TRAIN, key_metric="performance",
+                                                       ppo=TRANSPORT_DEFAULT_TRAIN.ppo))),
     "paper": ("The study: N = 25, 35, 55 on 100 episodes of <= 3000 actions, budgets 500-3000, "
               "200 episodes from a fixed and from the collinear start, of a policy of the default "
               "transport preset (trained first unless --run is given).",
-              TransportStudyConfig(train=TrainConfig(num_envs=4, steps_per_batch=15,
-                                                     total_steps=200_000, checkpoint_every=20,
-                                                     histogram_every=20, key_metric="success_rate",
-                                                     ppo=_PPO))),
+              TransportStudyConfig(train=replace(TRANSPORT_DEFAULT_TRAIN, render_every=0))),
 }
 
 

@@ -28,6 +28,14 @@ SourceKind = Literal["camera", "video", "folder"]
 DriverKind = Literal["stream", "dry_run"]
 
 
+def _refuse_unknown(table: dict, kind: type, what: str) -> None:
+    """ValueError naming the keys of ``table`` that are not fields of the dataclass ``kind``."""
+    valid = {f.name for f in dataclasses.fields(kind)}
+    unknown = sorted(set(table) - valid)
+    if unknown:
+        raise ValueError(f"unknown {what} setting(s) {unknown}; valid: {sorted(valid)}")
+
+
 @dataclass(frozen=True)
 class RigConfig:
     """A real rig: where frames come from, where the laser patterns go, how pixels map to um and
@@ -160,20 +168,14 @@ class RigConfig:
         """From plain values (a parsed file); ``spots`` and ``tracking`` as tables."""
         if not isinstance(data, dict):
             raise TypeError(f"a rig configuration must be a table of settings, got {type(data).__name__}")
-        valid = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - valid)
-        if unknown:
-            raise ValueError(f"unknown rig setting(s) {unknown}; valid: {sorted(valid)}")
+        _refuse_unknown(data, cls, "rig")
         data = dict(data)
         for key, kind in (("spots", SpotConfig), ("tracking", TrackingConfig)):
             if key in data:
                 table = data[key]
                 if not isinstance(table, dict):
                     raise TypeError(f"rig setting {key!r} must be a table, got {type(table).__name__}")
-                fields_ok = {f.name for f in dataclasses.fields(kind)}
-                bad = sorted(set(table) - fields_ok)
-                if bad:
-                    raise ValueError(f"unknown {key} setting(s) {bad}; valid: {sorted(fields_ok)}")
+                _refuse_unknown(table, kind, key)
                 data[key] = kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
         return cls(**data)
 

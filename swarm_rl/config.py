@@ -9,17 +9,29 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import tyro
 
-__all__ = ["ModelConfig", "PPOConfig", "TrainConfig", "RecipeConfig", "recipe_cli"]
+from swarm_rl.sweep import SweepConfig
+
+__all__ = ["ModelConfig", "PPOConfig", "TrainConfig", "RecipeConfig", "recipe_cli", "StudyConfig",
+           "PolicyStudyConfig", "TrainingStudyConfig", "check_at_least_one", "ROTATION_DEFAULT_TRAIN",
+           "ROTATION_STUDY_TRAIN", "TRANSPORT_DEFAULT_TRAIN", "QUICK_STUDY_TRAIN", "recipe_main"]
 
 _RESOLVABLE = ("gamma", "lr_critic")
 """PPOConfig fields that may be left at None and are filled from the task's defaults."""
+
+
+def check_at_least_one(cfg, names: Iterable[str]) -> None:
+    """Raise a ValueError naming the first field of ``cfg`` among ``names`` (counts, sizes,
+    lengths) whose value is below 1."""
+    for name in names:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
 
 
 def _check(ok: bool, message: str, value) -> None:
@@ -269,10 +281,8 @@ class RecipeConfig:
     """Training loop, PPO, networks, collection, logging (flags without a prefix)."""
 
     def __post_init__(self) -> None:
-        for name in ("n_agents", "episode_length", "final_eval_episodes", "final_eval_steps",
-                     "final_eval_envs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        check_at_least_one(self, ("n_agents", "episode_length", "final_eval_episodes",
+                                  "final_eval_steps", "final_eval_envs"))
         _check(self.reward in ("counterfactual", "team", "torque"),
                "reward must be 'counterfactual', 'team' or 'torque'", self.reward)
         _check(self.credit_substeps is None or self.credit_substeps >= 1,
@@ -282,6 +292,125 @@ class RecipeConfig:
         """The env options of the training env (``make_env(task, **options)``); task recipes
         add their own."""
         return {"n_agents": self.n_agents, "physics": self.physics, "max_steps": self.episode_length}
+
+
+ROTATION_DEFAULT_TRAIN = TrainConfig(num_envs=4, steps_per_batch=15, total_steps=37_000,
+                                     checkpoint_every=20, histogram_every=10, render_every=50,
+                                     ppo=PPOConfig())
+"""The training of ``recipes/rotation.py default`` (100 episodes of 370 actions in 4 envs, tuned
+PPO), which the rotation studies train too."""
+
+TRANSPORT_DEFAULT_TRAIN = TrainConfig(num_envs=4, steps_per_batch=15, total_steps=200_000,
+                                      checkpoint_every=20, histogram_every=20, render_every=100,
+                                      key_metric="success_rate", ppo=PPOConfig(gamma=0.995))
+"""The training of ``recipes/transport.py default`` (200 episodes of up to 1000 actions; a longer
+horizon than rotation's, gamma 0.995), which the transport studies train too."""
+
+ROTATION_STUDY_TRAIN = dataclasses.replace(ROTATION_DEFAULT_TRAIN, render_every=0)
+"""The rotation studies' training: the default rotation preset's, without rendered frames (the
+studies write their own figures and videos)."""
+
+QUICK_STUDY_TRAIN = TrainConfig(num_envs=2, steps_per_batch=10, total_steps=80, checkpoint_every=0,
+                                histogram_every=0, ppo=PPOConfig())
+"""The training of a study's ``quick`` preset: a few updates of a tiny swarm (a smoke test, not a
+result)."""
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """What every study recipe has: its directory, the training of its runs and where they run.
+
+    Study recipes subclass it (or one of the two below) with their own fields; ``_COUNTS`` names
+    the fields that must be >= 1, checked in ``__post_init__``.
+    """
+
+    study_dir: Path = Path("runs/studies")
+    """Study directory (run directories, CSV, PNG and tb/ inside)."""
+    train: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=TrainConfig)
+    """Training of the study's runs (counterfactual credit unless the study varies the reward;
+    flags without a prefix)."""
+    sweep: Annotated[SweepConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SweepConfig)
+    """Where the trainings run: local worker processes or Ray (flags without a prefix)."""
+
+    _COUNTS: ClassVar[tuple[str, ...]] = ()
+    _QUICK: ClassVar[Mapping[str, object]] = {}
+
+    def __post_init__(self) -> None:
+        check_at_least_one(self, self._COUNTS)
+
+    @classmethod
+    def quick(cls, name: str, **fields):
+        """The study's ``quick`` preset (a smoke test in seconds, not a result): the class's small
+        evaluation settings and a tiny policy trained for a few updates (``QUICK_STUDY_TRAIN``),
+        written to runs/studies/<name>-quick; ``fields`` override any of them."""
+        return cls(**{"study_dir": Path(f"runs/studies/{name}-quick"), "train": QUICK_STUDY_TRAIN,
+                      **cls._QUICK, **fields})
+
+
+@dataclass(frozen=True)
+class PolicyStudyConfig(StudyConfig):
+    """A study of one trained policy, evaluated under conditions of the study's choosing: the
+    policy is given as a run directory, or trained first (resumed if its directory exists)."""
+
+    run: Path | None = None
+    """Run directory of a trained policy of the study's task; None = train one at
+    train_n_agents into <study dir>/policy (resumed if it exists)."""
+    episodes: int = 10
+    """Evaluation episodes per point of the study (the paper: 10)."""
+    max_steps: int = 1000
+    """Actions per evaluation episode (the paper: 1000)."""
+    eval_envs: int = 5
+    """Envs simulated together in evaluation."""
+    eval_seed: int = 0
+    """Seed of the evaluation envs and of the policy's action sampling."""
+    train_n_agents: int = 30
+    """Swarm size of the policy trained when no run is given."""
+    train_episode_length: int = 370
+    """Actions per training episode of that policy."""
+
+    _COUNTS: ClassVar[tuple[str, ...]] = ("episodes", "max_steps", "eval_envs", "train_n_agents",
+                                          "train_episode_length")
+    _QUICK: ClassVar[Mapping[str, object]] = {"episodes": 2, "max_steps": 30, "eval_envs": 2,
+                                              "train_episode_length": 20}
+
+
+@dataclass(frozen=True)
+class TrainingStudyConfig(StudyConfig):
+    """A study of several trainings (seeds, and what the study varies), each evaluated after
+    training."""
+
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Training seeds (the same for every variant; --seed of the training is replaced by these)."""
+    n_agents: int = 30
+    """Swarm size N."""
+    final_eval_episodes: int = 10
+    """Evaluation after training: episodes (the paper: 10)."""
+    final_eval_steps: int = 1000
+    """Evaluation after training: actions per episode (transport: the success bound)."""
+    final_eval_envs: int = 5
+    """Envs simulated together in evaluation."""
+
+    _COUNTS: ClassVar[tuple[str, ...]] = ("n_agents", "final_eval_episodes", "final_eval_steps",
+                                          "final_eval_envs")
+    _QUICK: ClassVar[Mapping[str, object]] = {"seeds": (0,), "final_eval_episodes": 2,
+                                              "final_eval_envs": 2}
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            raise ValueError("seeds must not be empty")
+        super().__post_init__()
+
+
+def recipe_main(presets: Mapping, prog: str, run: Callable) -> Callable:
+    """A recipe's ``main(args=None, *, exit_on_error=False)``: ``recipe_cli`` bound to the
+    recipe's presets, program name and run function (``exit_on_error`` for ``__main__``)."""
+
+    def main(args: list[str] | None = None, *, exit_on_error: bool = False):
+        return recipe_cli(presets, prog, run, args, exit_on_error=exit_on_error)
+
+    main.__doc__ = (f"Parse the command line of {prog} (a preset name, then overrides), then run "
+                    "it; returns what the run returns.")
+    return main
 
 
 def recipe_cli(presets: Mapping, prog: str, run: Callable, args: list[str] | None = None, *,
