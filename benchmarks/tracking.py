@@ -271,6 +271,99 @@ def trackpy_anchor(frames, ours_pos):
           f"wall ({link_cpu:.1f} CPU) per frame")
 
 
+def _load_tracking(path):
+    """The tracking module of another version (a copy of rigs/tracking.py), for --compare."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tracking_compared", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def emulator_case(args):
+    """The emulator's case: 30 robots (10 in a row touching the rod) and a rod, 1024 x 1024 at
+    0.6 um/px, the default camera, moving under random actions of the experiment preset and
+    filmed 33 times per 10 s action; Tracker.update's CPU time per frame, split into the frames
+    it searched and the frames it fitted locally. With --compare OLD.py, the same frames through
+    that version's Tracker too, in alternating rounds."""
+    from swarm_rl.envs.physics import PhysicsParams, step
+    from swarm_rl.rigs.emulator import EmulatorConfig
+
+    emu = EmulatorConfig()
+    cal = emu.calibration()
+    fpa = args.frames_per_action
+    n_sub = max(500 // fpa, 1)
+    params = PhysicsParams.experiment(n_substeps=n_sub, stop_distance_um=np.inf, stop_angle_rad=np.inf)
+    cam = MicroscopeCamera(cal, emu.shape_px, emu.camera, seed=args.seed + 5)
+    rng = np.random.default_rng(args.seed + 5)
+    robots, rods, _, _ = packed_scene(rng, n=30, rod=(0.0, 0.0, np.pi / 2), field_um=300.0)
+    robots, rods = robots[None], rods[None]
+    frames, truths = [], []
+    n_actions = max(args.emulator_actions, 1)
+    for a in range(n_actions):
+        actions = rng.integers(0, 4, size=(1, robots.shape[1]))
+        for f in range(fpa):
+            frames.append(cam.render(robots[0], rods[0]))
+            truths.append((robots[0].copy(), rods[0].copy()))
+            robots, rods = step(robots, rods, actions, params, rng)
+    dt_frame = n_sub * params.dt_s
+
+    def run(tracker_cls):
+        tracker = tracker_cls(cal, n_max=40, max_step_um=3.0)
+        cpu, searched, reasons, states = [], [], {}, []
+        for k, frame in enumerate(frames):
+            c0 = time.process_time()
+            state = tracker.update(frame, k * dt_frame)
+            cpu.append(time.process_time() - c0)
+            searched.append(getattr(tracker, "last_searched", None))
+            why = getattr(tracker, "last_fallback", None)
+            if why:
+                reasons[why] = reasons.get(why, 0) + 1
+            states.append(state)
+        return np.array(cpu), np.array(searched), reasons, states
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrackingWarning)
+        run(Tracker)  # warm caches
+        cpu, searched, reasons, states = run(Tracker)
+    err, n_seen, n_in = [], 0, 0
+    for (truth, truth_rods), s in zip(truths, states):
+        r, c, d = match(truth[:, :2], s.robots_um[s.present, :2])
+        err += list(d)
+        n_seen += len(r)
+        n_in += len(truth)
+    print(f"\nEmulator case: 30 robots (10 touching the rod) + 1 rod, {emu.shape_px[0]}x{emu.shape_px[1]} px at "
+          f"{cal.um_per_px} um/px, {len(frames)} frames ({n_actions} actions x {fpa}), Tracker(search_every=4)")
+    loc = ~searched.astype(bool)
+    ms = 1e3 * cpu
+    print(f"  searched frames:       {int((~loc).sum()):4d}, CPU per frame median {np.median(ms[~loc]):.2f} ms, "
+          f"mean {np.mean(ms[~loc]):.2f} ms")
+    if loc.any():
+        line("locally fitted frames: CPU per frame, mean", f"{np.mean(ms[loc]):.2f} ms (median "
+             f"{np.median(ms[loc]):.2f}, {int(loc.sum())} frames)", "<= 6", np.mean(ms[loc]) <= 6)
+    line("all frames: CPU per frame, mean", f"{np.mean(ms):.2f} ms = {np.mean(ms) * fpa / 1e3:.3f} s per action",
+         "< 10", np.mean(ms) < 10)
+    print(f"  searches instead of local fits: {sum(reasons.values())}" + "".join(
+        f"\n    {n:4d} x {why}" for why, n in sorted(reasons.items(), key=lambda kv: -kv[1])))
+    print(f"  position error median / p95 {np.median(err):.3f} / {np.percentile(err, 95):.3f} um, per-frame "
+          f"recall {100 * n_seen / n_in:.2f}%")
+    if args.compare:
+        old = _load_tracking(args.compare)
+        rounds = {"old": [], "new": []}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            run(old.Tracker)
+            for _ in range(args.rounds):  # alternating: the machine's load hits both alike
+                rounds["old"].append(run(old.Tracker)[0].sum())
+                rounds["new"].append(run(Tracker)[0].sum())
+        o, n = np.array(rounds["old"]) / len(frames), np.array(rounds["new"]) / len(frames)
+        print(f"  side by side, {args.rounds} alternating rounds of the {len(frames)} frames: old {args.compare} "
+              f"{1e3 * np.median(o):.2f} ms, new {1e3 * np.median(n):.2f} ms CPU per frame (medians of "
+              f"rounds); old / new = {np.median(o / n):.2f} (per-round ratios "
+              f"{', '.join(f'{v:.2f}' for v in o / n)})")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=5, help="static frames for accuracy and timing")
@@ -278,11 +371,22 @@ def main() -> None:
     p.add_argument("--frames-per-action", type=int, default=33, help="frames per 10 s action (the lab's 3.3 Hz)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-trackpy", action="store_true")
+    p.add_argument("--emulator-case", action="store_true",
+                   help="only the emulator's case: Tracker.update per frame, split into searched and "
+                        "locally fitted frames (30 robots, 0.6 um/px)")
+    p.add_argument("--emulator-actions", type=int, default=4, help="actions filmed in the emulator's case")
+    p.add_argument("--compare", metavar="OLD.py", default=None,
+                   help="with --emulator-case: also time this copy of rigs/tracking.py on the same frames "
+                        "(e.g. git show main:rigs/tracking.py > /tmp/old.py), alternating rounds")
+    p.add_argument("--rounds", type=int, default=5, help="alternating rounds of --compare")
     args = p.parse_args()
     cv2.setNumThreads(1)
     print(f"rig vision benchmark: {SHAPE[0]}x{SHAPE[1]} px at {CAL.um_per_px} um/px, cv2 threads "
           f"{cv2.getNumThreads()}, OpenCV {cv2.__version__}")
     print(f"camera: {dataclasses.asdict(CameraConfig())}")
+    if args.emulator_case:
+        emulator_case(args)
+        return
     rng = np.random.default_rng(args.seed)
     cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
     robots, rods, _, _ = packed_scene(rng)

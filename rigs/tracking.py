@@ -176,7 +176,10 @@ def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
         coef = np.linalg.solve(bk.T @ bk + 1e-9 * np.eye(basis.shape[1]), bk.T @ low[keep])
         res = low - basis @ coef
         mad = np.median(np.abs(res[keep])) * 1.4826 + 1e-9 * abs(np.median(low))
-        keep = np.abs(res) < 3.0 * mad
+        new_keep = np.abs(res) < 3.0 * mad
+        if np.array_equal(new_keep, keep):
+            break  # the same blocks again: the same fit
+        keep = new_keep
     if coef is None:
         return None
     # evaluate on the block grid, then interpolate: the polynomial is smooth on that scale
@@ -202,9 +205,9 @@ def detect(frame, calibration: Calibration, config: TrackingConfig | None = None
 
 
 def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
-            prior_px: np.ndarray | None = None) -> Detections:
-    """:func:`detect`; with ``prior_px`` ((P, 2) x_px, y_px where robots were a moment ago) the
-    robots are fitted from there instead of searched for (see :meth:`_RobotFinder.find`)."""
+            memory: "_SearchMemory | None" = None) -> Detections:
+    """:func:`detect`; ``memory`` (if given) keeps what the frames fitted locally until the next
+    search need (the illumination, the rods, the dark spots nothing explains)."""
     cfg = TrackingConfig() if config is None else config
     if not isinstance(cfg, TrackingConfig):
         raise TypeError(f"config must be a TrackingConfig, got {type(cfg).__name__}")
@@ -219,6 +222,8 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     if min(h, w) < 4 * r_px:
         raise ValueError(f"frame {img.shape} is smaller than two robot diameters ({4 * r_px:.0f} px)")
     lo_hi = cv2.minMaxLoc(img)[:2]
+    if memory is not None:
+        memory.clear()
     unreadable = _unreadable(img, full, lo_hi)
     if unreadable:
         return _warn_all(Detections.empty((unreadable,)))
@@ -235,9 +240,9 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
         if sat > 0.01:
             messages.append(f"{100 * sat:.1f}% of the pixels are saturated: lower the exposure")
     finder = _RobotFinder(dev, r_px, cfg)
-    c_px, quality = finder.find(prior_px)
+    c_px, quality = finder.find()
     dark = _dark_regions(dev, c_px, r_px, cfg, calibration)
-    rods_px, rod_q, bubbles, rod_msgs = dark
+    rods_px, rod_q, bubbles, rod_msgs, bubble_msgs = dark
     messages += rod_msgs
     if len(c_px) and len(rods_px):
         keep = _off_rods(c_px, rods_px, r_px, cfg, calibration)
@@ -247,6 +252,13 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
         edge = ((c_px[:, 0] < r_px) | (c_px[:, 1] < r_px) | (c_px[:, 0] > w - 1 - r_px)
                 | (c_px[:, 1] > h - 1 - r_px))
         quality[edge] *= 0.5
+    if memory is not None:
+        memory.keep(frame, bg, dev, c_px, rods_px, rod_q, bubbles, bubble_msgs, r_px, cfg, calibration)
+    return _warn_all(_detections(c_px, quality, rods_px, rod_q, messages, cfg, calibration))
+
+
+def _detections(c_px, quality, rods_px, rod_q, messages, cfg: TrackingConfig, calibration: Calibration):
+    """Detections in um from robots (K, 3) x_px, y_px, angle_px and rods (R, 3) in px."""
     n_low = int((quality < cfg.min_quality).sum())
     if n_low:
         messages.append(f"{n_low} of {len(quality)} robot detections have quality < {cfg.min_quality}")
@@ -258,7 +270,7 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     if len(rods_px):
         rods_um[:, :2] = calibration.px_to_um(rods_px[:, :2])
         rods_um[:, 2] = np.mod(calibration.angle_px_to_um(rods_px[:, 2]), np.pi)
-    return _warn_all(Detections(robots_um, quality, rods_um, rod_q, c_px[:, :2].copy(), tuple(messages)))
+    return Detections(robots_um, quality, rods_um, rod_q, c_px[:, :2].copy(), tuple(messages))
 
 
 def _warn_all(det: Detections) -> Detections:
@@ -282,15 +294,203 @@ def _unreadable(img: np.ndarray, full: float | None, lo_hi: tuple[float, float] 
 
 
 
+# ====================================================================================== local frames
+_SAMPLE = 4  # the sparse check of a locally fitted frame reads every 4th pixel of every 4th row
+_NEW_DARK = 0.3  # darkness of a sampled pixel that only a robot, a rod or a known dark spot explains
+_GAIN_TOLERANCE = 0.1  # the illumination may change by this much between searches (else: search)
+
+
+class _SearchMemory:
+    """What the last full search leaves for the frames fitted locally until the next one: the
+    frame's format, its illumination, the rods and bubbles it found, the sampled pixels that were
+    dark with no robot or rod to explain them (dust, debris, what the search could not read), and
+    two frame-sized buffers reused for the patches."""
+
+    def __init__(self) -> None:
+        self.shape: tuple[int, int] | None = None
+        self.dtype = None
+        self.dev: np.ndarray | None = None
+        self.residual: np.ndarray | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self.shape is not None
+
+    def clear(self) -> None:
+        self.shape = None
+
+    def keep(self, frame, bg, dev, robots_px, rods_px, rod_q, bubbles, bubble_msgs, r_px,
+             cfg: TrackingConfig, cal: Calibration) -> None:
+        h, w = frame.shape
+        if self.dev is None or self.dev.shape != (h, w):
+            self.dev = np.zeros((h, w), np.float32)
+            self.residual = np.zeros((h, w), np.float32)
+        self.dtype = frame.dtype
+        self.bg = bg
+        self.bg_sample = np.ascontiguousarray(bg[::_SAMPLE, ::_SAMPLE])
+        self.rods_px, self.rod_quality = rods_px.copy(), rod_q.copy()
+        self.bubbles, self.bubble_msgs = list(bubbles), tuple(bubble_msgs)
+        dark = (dev[::_SAMPLE, ::_SAMPLE] < -_NEW_DARK).astype(np.uint8)
+        explained = _explained(dark.shape, robots_px, rods_px, r_px, 2.0, cfg, cal)
+        unexplained = dark & (explained == 0)
+        self.known_dark = cv2.dilate(unexplained, np.ones((3, 3), np.uint8))
+        self.shape = (h, w)
+
+
+def _explained(shape_s, robots_px, rods_px, r_px, margin_px, cfg: TrackingConfig, cal: Calibration):
+    """(hs, ws) uint8 mask of the sampled pixels that robots (K, 2+) px (discs of r + margin) and
+    rods (R, 3) px (their outline grown by margin) cover, on the grid of every _SAMPLE-th pixel."""
+    mask = np.zeros(shape_s, np.uint8)
+    if len(robots_px):
+        radius = int(math.ceil((r_px + margin_px) / _SAMPLE))
+        _stamp(mask, np.rint(robots_px[:, :2] / _SAMPLE).astype(np.int64), radius, 1)
+    hl = 0.5 * cfg.rod_length_um / cal.um_per_px + margin_px
+    hw = 0.5 * cfg.rod_width_um / cal.um_per_px + margin_px
+    for x, y, phi in rods_px:  # over rods, few
+        a = np.array([math.cos(phi), math.sin(phi)])
+        n = np.array([-a[1], a[0]])
+        c = np.array([x, y])
+        pts = np.array([c + hl * a + hw * n, c - hl * a + hw * n, c - hl * a - hw * n, c + hl * a - hw * n])
+        cv2.fillConvexPoly(mask, np.rint(pts / _SAMPLE).astype(np.int32), 1)
+    return mask
+
+
+def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemory,
+                  prior_px: np.ndarray, prior_quality: np.ndarray, max_step_um: float):
+    """The robots tracked, fitted in patches around where they were, and the rods refined where
+    they were, with the last search's illumination (scaled by the frame's overall brightness).
+    ``prior_px`` (P, 2): where the tracked robots were; ``prior_quality`` (P,): their last
+    quality. -> Detections (unwarned), or a str saying why the frame must be searched instead:
+    a robot not found within a radius of where it was, a robot or rod whose quality dropped
+    below ``min_quality``, a rod not found, dark pixels that nothing tracked explains (a
+    newcomer, a bubble), a changed illumination or frame format, a frame that may be unreadable."""
+    if not isinstance(frame, np.ndarray) or frame.shape != mem.shape or frame.dtype != mem.dtype:
+        return "the frame's shape or dtype changed"
+    if frame.dtype.kind == "f":
+        img, full = _as_frame(frame)  # NaN checks
+    else:
+        img, full = frame, (255.0 if frame.dtype == np.uint8 else 65535.0)
+    h, w = img.shape
+    s = cal.um_per_px
+    r = 0.5 * cfg.robot_diameter_um / s
+    step_px = max_step_um / s
+    # ---- the sparse check: readable, the same light, nothing new
+    sample = img[::_SAMPLE, ::_SAMPLE].astype(np.float32)
+    lo, hi = cv2.minMaxLoc(sample)[:2]
+    med = float(np.median(sample[::4, ::4]))
+    if ((full is not None and not 0.01 * full < med < full) or (full is None and hi <= 0)
+            or hi - lo <= 1e-6 * max(abs(hi), 1.0)):
+        return "the frame may be unreadable"
+    ratio = sample / mem.bg_sample
+    gain = float(np.median(ratio[::4, ::4]))
+    if not abs(gain - 1.0) <= _GAIN_TOLERANCE:
+        return f"the illumination changed (x{gain:.3f} since the last search)"
+    dark = (ratio < np.float32(gain * (1.0 - _NEW_DARK))).astype(np.uint8)
+    dark[mem.known_dark > 0] = 0
+    if dark.any():
+        dark[_explained(dark.shape, prior_px, mem.rods_px, r, 2.0 + step_px, cfg, cal) > 0] = 0
+        if dark.any():
+            ys, xs = np.nonzero(dark)
+            xy = cal.px_to_um(np.array([xs[0], ys[0]], float) * _SAMPLE)
+            return f"something dark that nothing tracked explains near ({xy[0]:.0f}, {xy[1]:.0f}) um"
+    messages: list[str] = []
+    if full is not None and hi >= full:
+        sat = float(np.count_nonzero(sample == np.float32(full))) / sample.size
+        if sat > 0.01:
+            messages.append(f"{100 * sat:.1f}% of the pixels are saturated: lower the exposure")
+    # ---- the patches: I / I0 - 1 around each robot
+    dev, residual = mem.dev, mem.residual
+    finder = _RobotFinder(dev, r, cfg, residual=residual)
+    reach = int(math.ceil(4.0 * r)) + finder.pad + 2  # what find_from reads around a prior
+    cint = np.rint(prior_px).astype(np.int64)
+    x0, x1 = np.clip(cint[:, 0] - reach, 0, w), np.clip(cint[:, 0] + reach + 1, 0, w)
+    y0, y1 = np.clip(cint[:, 1] - reach, 0, h), np.clip(cint[:, 1] + reach + 1, 0, h)
+    inv_gain = 1.0 / gain
+    for xa, xb, ya, yb in zip(x0.tolist(), x1.tolist(), y0.tolist(), y1.tolist()):  # over robots
+        if xa < xb and ya < yb:
+            d = dev[ya:yb, xa:xb]  # written in place (a view of the buffer)
+            cv2.divide(img[ya:yb, xa:xb], mem.bg[ya:yb, xa:xb], dst=d, scale=inv_gain, dtype=cv2.CV_32F)
+            cv2.subtract(d, 1.0, dst=d)
+            residual[ya:yb, xa:xb] = d
+    c_px, quality = finder.find_from(prior_px)
+    if len(c_px) != len(prior_px):
+        return "a tracked robot was not found within a radius of where it was"
+    if len(c_px):
+        dist, idx = cKDTree(c_px[:, :2]).query(prior_px, k=1)
+        if (dist > r).any() or len(np.unique(idx)) < len(idx):
+            return "a tracked robot was not found within a radius of where it was"
+    # ---- the rods, refined where they were
+    rods, rod_q = [], []
+    for rod, q_prev in zip(mem.rods_px, mem.rod_quality):  # over rods, few
+        out = _refine_rod_local(img, mem.bg, inv_gain, rod, c_px, r, step_px, cfg, cal)
+        if isinstance(out, str):
+            return out
+        if out[1] < cfg.min_quality <= q_prev:
+            return "a rod's quality dropped below min_quality"
+        rods.append(out[0])
+        rod_q.append(out[1])
+    rods_px, rod_q = np.array(rods).reshape(-1, 3), np.array(rod_q, np.float64)
+    if len(c_px) and len(rods_px) and not _off_rods(c_px, rods_px, r, cfg, cal).all():
+        return "a tracked robot lies inside a rod's outline"
+    if len(c_px):
+        quality = _flag_near(quality, c_px[:, :2], mem.bubbles, r)
+        edge = ((c_px[:, 0] < r) | (c_px[:, 1] < r) | (c_px[:, 0] > w - 1 - r) | (c_px[:, 1] > h - 1 - r))
+        quality[edge] *= 0.5
+        if ((quality[idx] < cfg.min_quality) & (prior_quality >= cfg.min_quality)).any():
+            return "a robot's quality dropped below min_quality"
+    mem.rods_px, mem.rod_quality = rods_px, rod_q
+    messages += mem.bubble_msgs
+    return _detections(c_px, quality, rods_px, rod_q, messages, cfg, cal)
+
+
+def _refine_rod_local(img, bg, inv_gain, rod, robots_px, r_px, step_px, cfg: TrackingConfig,
+                      cal: Calibration):
+    """One rod refined from where it was (x_px, y_px, phi_px) on a crop of the frame around it
+    -> (rod (3,), quality), or a str saying why not (it moved too far, faded, or reaches the edge)."""
+    h, w = img.shape
+    s = cal.um_per_px
+    length_px, width_px = cfg.rod_length_um / s, cfg.rod_width_um / s
+    x, y, phi = (float(v) for v in rod)
+    tip = 0.5 * length_px * np.array([math.cos(phi), math.sin(phi)])
+    for end in (np.array([x, y]) + tip, np.array([x, y]) - tip):
+        if not (width_px <= end[0] <= w - 1 - width_px and width_px <= end[1] <= h - 1 - width_px):
+            return "a rod reaches the frame's edge"
+    margin = 3.0 * step_px + 4.0  # how far the rod may have moved (the tracker's rod reach)
+    # what _refine_rod samples: the core window along the rod, from wherever it has moved to
+    reach = int(math.ceil(math.hypot(0.5 * length_px + 0.5 * width_px + 5.0, 0.25 * width_px + 1.5)
+                          + margin + 2.0))
+    xa, xb = max(int(x) - reach, 0), min(int(x) + reach + 1, w)
+    ya, yb = max(int(y) - reach, 0), min(int(y) + reach + 1, h)
+    dev = cv2.divide(img[ya:yb, xa:xb], bg[ya:yb, xa:xb], scale=inv_gain, dtype=cv2.CV_32F)
+    cv2.subtract(dev, 1.0, dst=dev)
+    mask = np.zeros(dev.shape, np.uint8)
+    if len(robots_px):
+        _stamp(mask, np.rint(robots_px[:, :2] - [xa, ya]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
+    out, quality, darkness, settled = _refine_rod(dev, mask, np.array([x - xa, y - ya, phi]), length_px,
+                                                  width_px, iterations=8)
+    out[:2] += [xa, ya]
+    if math.hypot(out[0] - x, out[1] - y) > margin:
+        return "a rod moved farther than the tracker's reach"
+    if darkness < cfg.rod_threshold:
+        return "a rod was not seen where it was"
+    if not settled:
+        return "a rod turned or moved too far to be refined from where it was"
+    return out, quality
+
+
 
 class _RobotFinder:
     """Robots in the flattened frame ``dev`` (I / I0 - 1): matched-filter candidates, a template
     fit of all of them at once, and deblending passes in crowds. Loops run over robots or
     passes, never over pixels."""
 
-    def __init__(self, dev: np.ndarray, r_px: float, cfg: TrackingConfig):
+    def __init__(self, dev: np.ndarray, r_px: float, cfg: TrackingConfig,
+                 residual: np.ndarray | None = None):
         self.dev, self.r, self.cfg = dev, r_px, cfg
         self.pad = int(math.ceil(r_px + 2))
+        # local mode (:meth:`find_from`): ``dev`` holds the frame only in patches around the robots,
+        # ``residual`` is a buffer of the frame's shape with the same patches copied in
+        self.residual = residual
 
     def candidates_mf(self, img: np.ndarray) -> np.ndarray:
         """(C, 2) x_px, y_px of peaks of a steerable matched filter on the half-resolution
@@ -306,7 +506,9 @@ class _RobotFinder:
         peak = cv2.dilate(score, np.ones((3, 3), np.uint8))
         peak = cv2.compare(score, peak, cv2.CMP_GE)
         peak &= cv2.compare(score, self.cfg.min_score, cv2.CMP_GE)
-        ys, xs = np.nonzero(peak)
+        nz = cv2.findNonZero(peak)  # row by row, as np.nonzero, several times faster
+        nz = np.zeros((0, 2), np.int32) if nz is None else nz.reshape(-1, 2)
+        xs, ys = nz[:, 0], nz[:, 1]
         hh, ww = score.shape
         ym, yp = np.clip(ys - 1, 0, hh - 1), np.clip(ys + 1, 0, hh - 1)
         xm, xp = np.clip(xs - 1, 0, ww - 1), np.clip(xs + 1, 0, ww - 1)
@@ -331,12 +533,9 @@ class _RobotFinder:
         out = arr[rows, cols]
         return out
 
-    def find(self, prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """-> (K, 3) x_px, y_px, heading angle in the image (rad); (K,) quality. ``prior``:
-        (P, 2) x_px, y_px where robots were a moment ago (moved less than a radius since): they
-        are fitted from there, and there is no search for others (see :meth:`_find_from`)."""
-        if prior is not None:
-            return self._find_from(np.asarray(prior, np.float64).reshape(-1, 2))
+    def find(self) -> tuple[np.ndarray, np.ndarray]:
+        """A search of the whole frame -> (K, 3) x_px, y_px, heading angle in the image (rad);
+        (K,) quality."""
         cfg, r = self.cfg, self.r
         cand = self.candidates_mf(self.dev)
         if len(cand) == 0:
@@ -363,11 +562,13 @@ class _RobotFinder:
         heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
         return np.stack([c_fit[:, 0], c_fit[:, 1], heading], -1), quality
 
-    def _find_from(self, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Robots fitted from their earlier positions (P, 2) px: a fit on the frame, then the
-        ones it rejects next to others are fitted again on the frame minus their neighbours,
-        and the crowded ones refitted as in :meth:`_deblend`. The matched-filter support of
-        each is its score's best cell next to the fitted centre."""
+    def find_from(self, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Robots fitted from their earlier positions (P, 2) px, no search for others: a fit on
+        the frame, then the ones it rejects next to others are fitted again on the frame minus
+        their neighbours, and the crowded ones refitted as in :meth:`_deblend`; one whose fit
+        fails is looked for with the matched filter within a radius of where it was. The
+        matched-filter support of each is its score's best cell next to the fitted centre.
+        Reads ``dev`` within ``4 r + pad + 2`` px of the priors only. -> as :meth:`find`."""
         cfg, r = self.cfg, self.r
         h, w = self.dev.shape
         prior = prior[(prior[:, 0] > -r) & (prior[:, 0] < w - 1 + r) & (prior[:, 1] > -r) & (prior[:, 1] < h - 1 + r)]
@@ -385,7 +586,7 @@ class _RobotFinder:
         c_ok, cap_ok, amp_ok, q_ok = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
         miss = np.flatnonzero(~sure)  # not found, or doubtful: hidden by neighbours?
         if cfg.deblend_passes and len(c_ok):
-            residual = self.dev.copy()
+            residual = self.dev.copy() if self.residual is None else self.residual
             fitter.subtract(residual, c_ok, cap_ok, amp_ok)
             alone = np.zeros(0, np.int64)
             if len(miss):  # fit them again on the frame without their neighbours
@@ -423,8 +624,10 @@ class _RobotFinder:
         if len(gone):
             cand, support = [], []
             for p in gone:  # over the robots not found, few
-                cand.append(self._candidates_near(self.dev, p[None]))
-                support.append(self._support())
+                near = self._candidates_near(self.dev, p[None])
+                close = np.hypot(*(near - p).T) <= r + 1.0  # it moved less than a radius
+                cand.append(near[close])
+                support.append(self._support()[close])
             cand, support = np.concatenate(cand), np.concatenate(support)
             if len(c_ok) and len(cand):
                 far = cKDTree(c_ok).query(cand, k=1)[0] > _OUTLINE * r
@@ -454,11 +657,11 @@ class _RobotFinder:
             # the half-resolution patches (2 x 2 means, as cv2.INTER_AREA) from the frame's own
             full = np.lib.stride_tricks.sliding_window_view(img, (2 * n, 2 * n))[2 * y, 2 * x]
             patch = full.reshape(len(c), n, 2, n, 2).mean(axis=(2, 4), dtype=np.float32)
-        else:
-            half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        else:  # next to the frame's edge: the cells clamped to it, as the half-resolution frame's edge
             off = np.arange(n)
-            patch = half[np.clip(y[:, None, None] + off[None, :, None], 0, hh - 1),
-                         np.clip(x[:, None, None] + off[None, None, :], 0, ww - 1)]
+            iy = (2 * np.clip(y[:, None] + off, 0, hh - 1))[:, :, None]
+            ix = (2 * np.clip(x[:, None] + off, 0, ww - 1))[:, None, :]
+            patch = np.float32(0.25) * (img[iy, ix] + img[iy + 1, ix] + img[iy, ix + 1] + img[iy + 1, ix + 1])
         resp = (patch.reshape(len(c), n * n) @ kernels).reshape(len(c), 3, 9)  # (K, kernel, cell)
         best = (resp[:, 0] + np.hypot(resp[:, 1], resp[:, 2])).max(axis=1)  # the score's best cell
         return best.astype(np.float64) / (2.0 * self.cfg.min_score)
@@ -882,7 +1085,7 @@ def _stamp(img: np.ndarray, centres: np.ndarray, radius: int, value: int) -> Non
 
 def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
     """Rods and large dark blobs -> (rods (R, 3) x_px, y_px, phi_px; quality (R,);
-    bubble boxes [(x0, y0, x1, y1) px]; messages)."""
+    bubble boxes [(x0, y0, x1, y1) px]; messages; the messages about bubbles)."""
     h, w = dev.shape
     half = cv2.resize(dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
     mask = (half < -cfg.rod_threshold).astype(np.uint8)
@@ -897,7 +1100,7 @@ def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
     s = cal.um_per_px
     length_px, width_px = cfg.rod_length_um / s, cfg.rod_width_um / s
     robot_area_half = math.pi * r_px * r_px / 4
-    rods, quality, bubbles, msgs = [], [], [], []
+    rods, quality, bubbles, msgs, bubble_msgs = [], [], [], [], []
     for k in range(1, n):  # over dark components, few per frame
         x0, y0, bw, bh, area = (int(v) for v in stats[k])
         if area < 0.5 * robot_area_half:
@@ -916,7 +1119,7 @@ def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
             cx = 2 * (x0 + m["m10"] / m["m00"]) + 0.5
             cy = 2 * (y0 + m["m01"] / m["m00"]) + 0.5
             phi = 0.5 * math.atan2(2 * mu11, mu20 - mu02)
-            rod, q = _refine_rod(dev, robot_mask, np.array([cx, cy, phi]), length_px, width_px)
+            rod, q, _, _ = _refine_rod(dev, robot_mask, np.array([cx, cy, phi]), length_px, width_px)
             if touches:
                 q = min(q, 0.2)
                 xy = cal.px_to_um(rod[:2])
@@ -927,22 +1130,26 @@ def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
         elif area > cfg.bubble_area_robots * robot_area_half:
             bubbles.append(box)
             xy = cal.px_to_um(np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2]))
-            msgs.append(f"a large dark region ({area * 4 * s * s:.0f} um^2, a bubble or debris?) near "
-                        f"({xy[0]:.0f}, {xy[1]:.0f}) um: robots on it are flagged low quality")
+            bubble_msgs.append(f"a large dark region ({area * 4 * s * s:.0f} um^2, a bubble or debris?) "
+                               f"near ({xy[0]:.0f}, {xy[1]:.0f}) um: robots on it are flagged low quality")
+            msgs.append(bubble_msgs[-1])
     rods_arr = np.array(rods).reshape(-1, 3)
-    return rods_arr, np.array(quality, dtype=np.float64), bubbles, msgs
+    return rods_arr, np.array(quality, dtype=np.float64), bubbles, msgs, bubble_msgs
 
 
-def _refine_rod(dev, robot_mask, rod, length_px, width_px):
+def _refine_rod(dev, robot_mask, rod, length_px, width_px, iterations: int = 6):
     """Sub-pixel rod centre and axis from the darkness profile sampled in the rod's frame,
-    leaving out what robots hide (and its mirror image, so that hiding does not bias)."""
+    leaving out what robots hide (and its mirror image, so that hiding does not bias).
+    -> (x_px, y_px, phi_px) (3,), quality (the share of the rod seen), the mean darkness of the
+    core's central part that robots leave visible (0 if none is), whether the iterations settled
+    (the last correction under a twentieth of a pixel and a thirtieth of a degree)."""
     x, y, phi = (float(v) for v in rod)
     half_l = 0.5 * length_px + 0.5 * width_px + 4.0
     half_w = 0.25 * width_px + 0.5  # the core: robots touching the rod do not reach it
     u = np.arange(-math.ceil(half_l), math.ceil(half_l) + 1, dtype=np.float32)
     v = np.arange(-math.ceil(half_w), math.ceil(half_w) + 1, dtype=np.float32)
-    valid_frac = 0.0
-    for _ in range(6):  # the core window shrinks each correction: iterate to the fixed point
+    valid_frac, darkness, settled = 0.0, 0.0, False
+    for _ in range(iterations):  # the core window shrinks each correction: iterate to the fixed point
         cp, sp = math.cos(phi), math.sin(phi)
         mx = (x + u[None, :] * cp - v[:, None] * sp).astype(np.float32)
         my = (y + u[None, :] * sp + v[:, None] * cp).astype(np.float32)
@@ -955,6 +1162,8 @@ def _refine_rod(dev, robot_mask, rod, length_px, width_px):
         weight = dark.sum(axis=0)
         central = np.abs(u) <= 0.4 * length_px
         use = col_ok & central & (weight > 0)
+        darkness = float(weight[use].mean()) / len(v) if use.any() else 0.0
+        off = slope = shift = 0.0
         if use.sum() >= 5:
             s_c = (dark * v[:, None]).sum(axis=0)[use] / weight[use]
             uu, ww = u[use].astype(np.float64), weight[use].astype(np.float64)
@@ -972,8 +1181,11 @@ def _refine_rod(dev, robot_mask, rod, length_px, width_px):
             x += shift * math.cos(phi)
             y += shift * math.sin(phi)
         valid_frac = float(sym.mean())
+        settled = abs(off) < 0.05 and abs(shift) < 0.05 and abs(slope) < 5e-4
+        if settled:
+            break  # at the fixed point (to a twentieth of a pixel, a thirtieth of a degree)
     quality = float(np.clip(valid_frac / 0.5, 0.0, 1.0))
-    return np.array([x, y, math.fmod(phi, math.pi)]), quality
+    return np.array([x, y, math.fmod(phi, math.pi)]), quality, darkness, settled
 
 
 # ====================================================================================== tracker
@@ -1034,10 +1246,20 @@ class Tracker:
         swap_margin_um: two links whose swap would cost less extra distance than this are
             reported as 'ambiguous' (default: one robot radius).
         search_every: every this many frames the whole frame is searched for robots; in the
-            frames between, the robots tracked are fitted from where they were (they must move
-            less than a robot radius per frame) and nothing else is looked for, unless a slot's
-            robot is lost (then every frame is searched until it is found or freed). 1: search
-            every frame. A robot that comes into view is found within this many frames.
+            frames between, only patches around the tracked robots and the rods are read: the
+            robots are fitted from where they were (they must move less than a robot radius per
+            frame) and the rods refined, with the last search's illumination. Such a frame is
+            searched instead when a tracked robot is not found within a radius of where it was,
+            a detection's quality drops below ``min_quality``, a rod is not seen where it was,
+            the illumination changed, or a sparse check (every 4th pixel of every 4th row) sees
+            dark pixels that no tracked robot, rod or dark spot of the last search explains (a
+            newcomer's cap, a bubble); and every frame is searched while a slot's robot is lost.
+            1: search every frame. A robot that comes into view is found at once if the sparse
+            check sees it, else within this many frames.
+
+    After :meth:`detect` (or :meth:`update`), ``last_searched`` says whether the frame was
+    searched as a whole and ``last_fallback`` why a frame meant to be fitted locally was
+    searched (None when it was not).
     """
 
     def __init__(self, calibration: Calibration, *, n_max: int, max_step_um: float,
@@ -1071,8 +1293,12 @@ class Tracker:
         self._rods = np.full((self.n_rods, 3), np.nan)
         self._rod_seen = np.zeros(self.n_rods, bool)
         self._rod_missed = np.zeros(self.n_rods, np.int64)
+        self._quality = np.zeros(self.n_max)  # each slot's last detection quality
         self._t_s: float | None = None
         self._since_search = 0  # frames fitted from the tracked positions since the last search
+        self._memory = _SearchMemory()
+        self.last_searched: bool | None = None
+        self.last_fallback: str | None = None
 
     def update(self, frame, t_s: float) -> TrackState:
         """Detect in ``frame`` ((H, W) grayscale) taken at ``t_s`` (s, increasing) and link."""
@@ -1081,16 +1307,24 @@ class Tracker:
 
     def detect(self, frame) -> Detections:
         """:func:`detect` for the next frame, or (between the searches of ``search_every``)
-        the tracked robots fitted from where they were; link the result with
-        :meth:`update_detections`."""
-        prior_px = None
+        the tracked robots fitted and the rods refined in patches around where they were; link
+        the result with :meth:`update_detections`."""
+        self.last_fallback = None
         lost = (self._assigned & (self._missed > 0)).any()
-        if self._since_search + 1 < self.search_every and self._assigned.any() and not lost:
-            prior_px = self.calibration.um_to_px(self._pos[self._assigned, :2])
-            self._since_search += 1
-        else:
-            self._since_search = 0
-        return _detect(frame, self.calibration, self.config, prior_px)
+        if (self._since_search + 1 < self.search_every and self._assigned.any() and not lost
+                and self._memory.ready):
+            slots = np.flatnonzero(self._assigned)
+            prior_px = self.calibration.um_to_px(self._pos[slots, :2])
+            out = _detect_local(frame, self.calibration, self.config, self._memory, prior_px,
+                                self._quality[slots], self.max_step_um)
+            if isinstance(out, Detections):
+                self._since_search += 1
+                self.last_searched = False
+                return _warn_all(out)
+            self.last_fallback = out
+        self._since_search = 0
+        self.last_searched = True
+        return _detect(frame, self.calibration, self.config, self._memory)
 
     def _check_time(self, t_s) -> None:
         if isinstance(t_s, bool) or not isinstance(t_s, (int, float, np.integer, np.floating)) or not math.isfinite(t_s):
@@ -1149,6 +1383,7 @@ class Tracker:
             warnings.warn(f"{len(new) - len(free)} robot(s) seen with every one of the {self.n_max} slots "
                           "taken: they are not tracked (raise n_max?)", TrackingWarning, stacklevel=2)
         rods, rod_present = self._link_rods(det, events, t_s)
+        self._quality = np.where(present, quality, self._quality)
         return TrackState(float(t_s), self._pos.copy(), present, self._assigned.copy(), self._missed.copy(),
                           quality, rods, rod_present, tuple(events), det)
 
