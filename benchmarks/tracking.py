@@ -275,8 +275,11 @@ def _load_tracking(path):
     """The tracking module of another version (a copy of rigs/tracking.py), for --compare."""
     import importlib.util
 
+    import sys
+
     spec = importlib.util.spec_from_file_location("tracking_compared", path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 

@@ -703,10 +703,18 @@ class _RobotFinder:
             fit_new = _TemplateFit(residual, r, self.pad, fitter.template)
             n_c, n_cap, n_amp, n_ncc = fit_new.fit(new, self._cap_guess(residual, new))
             n_ok, n_q = self._accept(n_c, n_cap, n_amp, n_ncc, new, support_new)
-            if not n_ok.any():
-                break
+            failed = np.flatnonzero(~n_ok)
             n_c, n_cap, n_amp, n_q = n_c[n_ok], n_cap[n_ok], n_amp[n_ok], n_q[n_ok]
             fitter.subtract(residual, n_c, n_cap, n_amp)
+            # candidates that failed alone next to each other: robots too close for one template each
+            g_c, g_cap, g_amp, g_q = self._fit_groups(residual, fitter, new[failed], support_new[failed],
+                                                      np.concatenate([c_fit, n_c]))
+            if len(g_c):
+                fitter.subtract(residual, g_c, g_cap, g_amp)
+                n_c, n_cap = np.concatenate([n_c, g_c]), np.concatenate([n_cap, g_cap])
+                n_amp, n_q = np.concatenate([n_amp, g_amp]), np.concatenate([n_q, g_q])
+            if len(n_c) == 0:
+                break
             c_fit, cap_fit = np.concatenate([c_fit, n_c]), np.concatenate([cap_fit, n_cap])
             amp, quality = np.concatenate([amp, n_amp]), np.concatenate([quality, n_q])
             focus = np.r_[np.zeros(len(c_fit) - len(n_c), bool), np.ones(len(n_c), bool)]
@@ -724,6 +732,52 @@ class _RobotFinder:
                 c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
                 focus = focus[keep]
         return c_fit, cap_fit, amp, quality
+
+    def _fit_groups(self, residual, fitter: "_TemplateFit", cand, support, found):
+        """Joint fits of tight groups: candidates (C, 2) px on ``residual`` (the frame minus the
+        robots ``found`` (F, 2) so far) whose one-template fits failed and that lie in groups of
+        two or three within 2.6 radii of each other (the matched filter puts one peak between two
+        touching robots whose caps face each other, or peaks pulled towards each other): each
+        group's templates are fitted together (every robot on the residual minus the others'
+        current templates, iterated) and the robots that pass the usual tests are kept.
+        -> (c (G, 2), cap angle (G,), amp (G,), quality (G,)) of the robots found."""
+        r = self.r
+        none = np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0)
+        if len(cand) < 2:
+            return none
+        pairs = cKDTree(cand).query_pairs(2.6 * r, output_type="ndarray")
+        if len(pairs) == 0:
+            return none
+        # groups of at most three, the closest pairs joined first (a chain along a packed row
+        # splits into its tightest pairs and triples)
+        group = np.arange(len(cand))
+        d = np.hypot(*(cand[pairs[:, 0]] - cand[pairs[:, 1]]).T)
+        for i, j in pairs[np.argsort(d, kind="stable")]:  # over close pairs of failed candidates, few
+            gi, gj = group[i], group[j]
+            if gi != gj and np.count_nonzero(group == gi) + np.count_nonzero(group == gj) <= 3:
+                group[group == gj] = gi
+        labels, size = np.unique(group, return_counts=True)
+        members = [np.flatnonzero(group == g) for g in labels[size >= 2]]
+        if not members:
+            return none
+        idx = np.concatenate(members)
+        partners = np.full((len(idx), 2), -1, np.int64)  # each robot's group mates, in idx's order
+        at = 0
+        for m in members:  # over groups, few
+            for a in range(len(m)):
+                mates = [at + b for b in range(len(m)) if b != a]
+                partners[at + a, :len(mates)] = mates
+            at += len(m)
+        seeds = cand[idx]
+        fit_g = _TemplateFit(residual, r, self.pad, fitter.template)
+        c, cap, amp, ncc = fit_g.fit(seeds, self._cap_guess(residual, seeds), iterations=8, partners=partners)
+        # seeds sit up to a radius off their robot (between the two): allow 1.5 radii of travel
+        ok, quality = self._accept(c, cap, amp, ncc, seeds, support[idx], max_move=1.5 * r)
+        if len(found):
+            ok &= cKDTree(found).query(c, k=1)[0] > _EXCLUSION * r
+        keep = np.flatnonzero(ok)
+        keep = keep[_suppress_duplicates(c[keep], quality[keep], _EXCLUSION * r)]
+        return c[keep], cap[keep], amp[keep], quality[keep]
 
     def _candidates_near(self, img: np.ndarray, xy: np.ndarray) -> np.ndarray:
         """Matched-filter candidates inside the bounding box of xy (padded), in frame px."""
@@ -749,13 +803,14 @@ class _RobotFinder:
         mx, my, _ = _cap_moment(dv, px, py, self.r)
         return np.arctan2(my, mx)
 
-    def _accept(self, c_fit, cap_fit, amp, ncc, cand, support):
-        """Which fitted candidates are robots, and their quality in [0, 1]."""
+    def _accept(self, c_fit, cap_fit, amp, ncc, cand, support, max_move: float | None = None):
+        """Which fitted candidates are robots, and their quality in [0, 1]; a fit that moved
+        ``max_move`` px (default a radius) or more from its candidate belongs to no robot."""
         cfg, r = self.cfg, self.r
         h, w = self.dev.shape
         inside = ((c_fit[:, 0] >= -0.5) & (c_fit[:, 0] <= w - 0.5) & (c_fit[:, 1] >= -0.5)
                   & (c_fit[:, 1] <= h - 0.5))
-        moved = np.hypot(*(c_fit - cand).T) < r  # a candidate that ran off belongs to no robot
+        moved = np.hypot(*(c_fit - cand).T) < (r if max_move is None else max_move)
         cint = np.rint(c_fit).astype(np.int64)
         off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
         dv = self._patch(self.dev, cint)
@@ -915,6 +970,16 @@ class _TemplateFit:
         # the rendered sprite was cut by the window around its rounded centre: close enough here
         return t * own[:, None].astype(np.float32)
 
+    def _minus_partners(self, s, c, angle, amp, partners) -> np.ndarray:
+        """(K, M) samples s minus every robot's partners' templates seen from its grid."""
+        s = s.copy()
+        for col in partners.T:  # over the partner columns, two at most
+            has = np.flatnonzero(col >= 0)
+            if len(has):
+                p = col[has]
+                s[has] -= self._own_at(c[has], angle[has], c[p], angle[p], amp[p])
+        return s
+
     def subtract(self, img: np.ndarray, c: np.ndarray, angle: np.ndarray, amp: np.ndarray,
                  sign: float = 1.0) -> None:
         """img -= sign * amp * template of every robot, rotated and placed (in place)."""
@@ -950,10 +1015,13 @@ class _TemplateFit:
             self.dev = saved
 
     def fit(self, c: np.ndarray, angle: np.ndarray, iterations: int = 4, add_own: bool = False,
-            sample: np.ndarray | None = None):
+            sample: np.ndarray | None = None, partners: np.ndarray | None = None):
         """-> centres (K, 2) px, cap angles (K,), contrast relative to the template (K,),
         normalised correlation with the template inside the disc (K,). ``sample``: the frame
-        already sampled at (c, angle) ((K, M), what the last fit left in ``last_sample``)."""
+        already sampled at (c, angle) ((K, M), what the last fit left in ``last_sample``).
+        ``partners`` (K, P) int: indices (in this batch, -1 for none) of robots fitted jointly
+        with each one: every step fits a robot on the frame minus its partners' current templates
+        (a joint least-squares fit of the group, iterated)."""
         t, j, jj, win, m, tv_ = self._jac
         c = c.astype(np.float64).copy()
         angle = angle.astype(np.float64).copy()
@@ -967,6 +1035,8 @@ class _TemplateFit:
             s = self._sample(c, angle) if it > 0 or sample is None else sample
             if own is not None:  # the robot's own template was taken out with the others: put it back
                 s = s + self._own_at(c, angle, c0, a0, own)
+            if partners is not None:
+                s = self._minus_partners(s, c, angle, amp, partners)
             sf = s
             w = win[None, :] * robust
             d = np.stack([np.ones(k), np.ones(k), amp, amp, amp], -1)  # (K, 5)
@@ -988,10 +1058,12 @@ class _TemplateFit:
         s = self._sample(c, angle)
         if own is not None:
             s = s + self._own_at(c, angle, c0, a0, own)
+        if partners is not None:
+            s = self._minus_partners(s, c, angle, amp, partners)
         sv = s[:, m]
         sv = sv - sv.mean(axis=1, keepdims=True)
         ncc = (sv @ tv_) / np.maximum(np.sqrt((sv * sv).sum(axis=1) * (tv_ @ tv_)), 1e-12)
-        self.last_sample = None if own is not None else s
+        self.last_sample = None if own is not None or partners is not None else s
         return c, angle, amp, ncc
 
 

@@ -442,3 +442,43 @@ def test_tracker_keeps_robots_that_move_far_between_searches():
         r, c, d = _match(robots, s.robots_um[s.present])
         assert len(r) == 4 and s.present.sum() == 4 and not any(e.kind == "lost" for e in s.events)
         assert d.max() < 0.3  # the issue's 95th-percentile bound
+
+
+def _rows_along_a_rod(seed):
+    """Three hexagonal rows of robots on both sides of a rod at 0.5 um/px, the first rows touching
+    it (0.15 um gaps), headings uniform from the seed: (robots (96, 3), rods (1, 3), first_row (96,))."""
+    rng = np.random.default_rng(seed)
+    phi = 0.9
+    ax, nrm = np.array([np.cos(phi), np.sin(phi)]), np.array([-np.sin(phi), np.cos(phi)])
+    pts, first = [], []
+    for k in range(3):
+        for side in (1, -1):
+            off = side * (6.15 + k * 6.15 * np.sqrt(3) / 2)
+            for u in np.arange(-48 + (k % 2) * 6.15 / 2, 48, 6.15):
+                pts.append(u * ax + off * nrm)
+                first.append(k == 0)
+    pts = np.array(pts)
+    return np.c_[pts, rng.uniform(-np.pi, np.pi, len(pts))], np.array([[0.0, 0.0, phi]]), np.array(first)
+
+
+@pytest.mark.parametrize("seed", [3, 6])
+def test_touching_robots_the_matched_filter_merges_are_found_by_a_joint_fit(seed, monkeypatch):
+    """Scenes (fixed seeds) where touching robots of the first row give matched-filter peaks
+    between them, so that one template each fails: the joint fit of the group finds them all,
+    with no false detection."""
+    cal = Calibration(0.5, offset_um=(-96.0, 96.0))  # 384 px = 192 um
+    robots, rods, first = _rows_along_a_rod(seed)
+    frame = MicroscopeCamera(cal, (384, 384), seed=seed).render(robots, rods)
+    det = detect(frame, cal)
+    r, c, d = _match(robots, det.robots_um)
+    assert len(r) == len(robots) and len(det.robots_um) == len(robots)  # all found, none false
+    assert np.percentile(d, 95) < 0.3  # the issue's 95th-percentile bound
+    e = np.degrees(np.abs(np.angle(np.exp(1j * (det.robots_um[c, 2] - robots[r, 2])))))
+    assert np.percentile(e, 95) < 15.0  # the issue's orientation bound
+    # without the joint fit, robots of the first row are missed in these scenes
+    from swarm_rl.rigs import tracking
+    none = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0))
+    monkeypatch.setattr(tracking._RobotFinder, "_fit_groups", lambda self, *args: none)
+    alone = detect(frame, cal)
+    r_alone = _match(robots, alone.robots_um)[0]
+    assert first[r_alone].sum() < first.sum()
