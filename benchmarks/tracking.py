@@ -11,6 +11,15 @@ The moving episode is the physics engine's experiment preset with random actions
 ``--frames-per-action`` times per 10 s action (33: the lab's 3.3 Hz). trackpy (optional, ``pip install trackpy``) runs
 locate + link on the same frames as an anchor (it gets the flattened |I/I0 - 1| image, on which
 a Janus disc is one bright blob; trackpy has no orientation).
+
+    python benchmarks/tracking.py --emulator-case [--emulator-actions 4] [--compare OLD.py --rounds 5]
+
+The emulator's case instead: 30 robots and a rod at 1024 x 1024, 0.6 um/px, filmed 33 times per
+action while they move; Tracker.update's CPU time per frame split into the frames it searched and
+those it fitted locally (patches around the tracked robots and the rod), the reasons it searched
+instead of fitting locally, and, with --compare, the same frames through another version of
+rigs/tracking.py (e.g. ``git show main:rigs/tracking.py > /tmp/old.py``) in alternating rounds,
+so that a shared machine's load hits both alike: the ratio old / new.
 """
 
 from __future__ import annotations
@@ -353,18 +362,50 @@ def emulator_case(args):
           f"recall {100 * n_seen / n_in:.2f}%")
     if args.compare:
         old = _load_tracking(args.compare)
-        rounds = {"old": [], "new": []}
+        print(f"  side by side with {args.compare}, {args.rounds} rounds, old and new interleaved frame by frame "
+              "(each with its own tracker, the order swapped every frame), CPU time:")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            run(old.Tracker)
-            for _ in range(args.rounds):  # alternating: the machine's load hits both alike
-                rounds["old"].append(run(old.Tracker)[0].sum())
-                rounds["new"].append(run(Tracker)[0].sum())
-        o, n = np.array(rounds["old"]) / len(frames), np.array(rounds["new"]) / len(frames)
-        print(f"  side by side, {args.rounds} alternating rounds of the {len(frames)} frames: old {args.compare} "
-              f"{1e3 * np.median(o):.2f} ms, new {1e3 * np.median(n):.2f} ms CPU per frame (medians of "
-              f"rounds); old / new = {np.median(o / n):.2f} (per-round ratios "
-              f"{', '.join(f'{v:.2f}' for v in o / n)})")
+            per = {"old": np.zeros(len(frames)), "new": np.zeros(len(frames))}
+            for rnd in range(args.rounds + 1):  # round 0 warms the caches
+                trackers = {"old": old.Tracker(cal, n_max=40, max_step_um=3.0),
+                            "new": Tracker(cal, n_max=40, max_step_um=3.0)}
+                for k, frame in enumerate(frames):
+                    for name in (("old", "new") if (k + rnd) % 2 else ("new", "old")):
+                        c0 = time.process_time()
+                        trackers[name].update(frame, k * dt_frame)
+                        if rnd:
+                            per[name][k] += time.process_time() - c0
+        o, n = per["old"] / args.rounds, per["new"] / args.rounds
+        print(f"    Tracker.update, the {len(frames)} frames above: old {1e3 * o.mean():.2f} ms, new "
+              f"{1e3 * n.mean():.2f} ms per frame: old / new = {o.sum() / n.sum():.2f}; on the frames the new one "
+              f"fits locally {o[loc].sum() / n[loc].sum():.2f}, on those it searches {o[~loc].sum() / n[~loc].sum():.2f}")
+        compare_detect(old, args, [(frames[k], cal) for k in range(0, len(frames), max(len(frames) // 5, 1))][:5],
+                       "30 robots, 0.6 um/px")
+        rng200 = np.random.default_rng(args.seed)
+        cam200 = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
+        scenes = [packed_scene(rng200, rod=(rng200.uniform(-60, 60), rng200.uniform(-60, 60),
+                                            rng200.uniform(0, np.pi))) for _ in range(5)]
+        compare_detect(old, args, [(cam200.render(sc[0], sc[1]), CAL) for sc in scenes],
+                       "200 robots (66 packed along the rod), 0.5 um/px")
+
+
+def compare_detect(old, args, frames_cal, what):
+    """Standalone detect() of the old and the new version on the same frames, interleaved."""
+    per = {"old": 0.0, "new": 0.0}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for rnd in range(args.rounds + 1):
+            for k, (frame, cal) in enumerate(frames_cal):
+                for name, fn in ((("old", old.detect), ("new", detect)) if (k + rnd) % 2
+                                 else (("new", detect), ("old", old.detect))):
+                    c0 = time.process_time()
+                    fn(frame, cal)
+                    if rnd:
+                        per[name] += time.process_time() - c0
+    n = args.rounds * len(frames_cal)
+    print(f"    detect() alone, {len(frames_cal)} frames of {what}: old {1e3 * per['old'] / n:.1f} ms, new "
+          f"{1e3 * per['new'] / n:.1f} ms per frame: old / new = {per['old'] / per['new']:.2f}")
 
 
 def main() -> None:
@@ -384,12 +425,14 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=5, help="alternating rounds of --compare")
     args = p.parse_args()
     cv2.setNumThreads(1)
+    if args.emulator_case:
+        print(f"rig vision benchmark, the emulator's case: cv2 threads {cv2.getNumThreads()}, OpenCV "
+              f"{cv2.__version__}, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        emulator_case(args)
+        return
     print(f"rig vision benchmark: {SHAPE[0]}x{SHAPE[1]} px at {CAL.um_per_px} um/px, cv2 threads "
           f"{cv2.getNumThreads()}, OpenCV {cv2.__version__}")
     print(f"camera: {dataclasses.asdict(CameraConfig())}")
-    if args.emulator_case:
-        emulator_case(args)
-        return
     rng = np.random.default_rng(args.seed)
     cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
     robots, rods, _, _ = packed_scene(rng)

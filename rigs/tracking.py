@@ -703,7 +703,8 @@ class _RobotFinder:
             fit_new = _TemplateFit(residual, r, self.pad, fitter.template)
             n_c, n_cap, n_amp, n_ncc = fit_new.fit(new, self._cap_guess(residual, new))
             n_ok, n_q = self._accept(n_c, n_cap, n_amp, n_ncc, new, support_new)
-            failed = np.flatnonzero(~n_ok)
+            # (in the first pass: later ones look only next to the robots the last one added)
+            failed = np.flatnonzero(~n_ok) if focus.all() else np.zeros(0, np.int64)
             n_c, n_cap, n_amp, n_q = n_c[n_ok], n_cap[n_ok], n_amp[n_ok], n_q[n_ok]
             fitter.subtract(residual, n_c, n_cap, n_amp)
             # candidates that failed alone next to each other: robots too close for one template each
@@ -770,7 +771,17 @@ class _RobotFinder:
             at += len(m)
         seeds = cand[idx]
         fit_g = _TemplateFit(residual, r, self.pad, fitter.template)
-        c, cap, amp, ncc = fit_g.fit(seeds, self._cap_guess(residual, seeds), iterations=8, partners=partners)
+        c, cap, amp, ncc = fit_g.fit(seeds, self._cap_guess(residual, seeds), iterations=4, partners=partners)
+        # four steps tell some non-robots apart: the others go on with the group mates that are left
+        hopeful = ((ncc >= self.cfg.min_match - 0.25) & (amp > 0.2) & (amp < 4.0)
+                   & (np.hypot(*(c - seeds).T) < 2.0 * r))
+        if not hopeful.any():
+            return none
+        renum = np.cumsum(hopeful) - 1
+        partners = np.where(partners >= 0, np.where(hopeful[np.maximum(partners, 0)],
+                                                    renum[np.maximum(partners, 0)], -1), -1)[hopeful]
+        seeds, idx = seeds[hopeful], idx[hopeful]
+        c, cap, amp, ncc = fit_g.fit(c[hopeful], cap[hopeful], iterations=4, partners=partners)
         # seeds sit up to a radius off their robot (between the two): allow 1.5 radii of travel
         ok, quality = self._accept(c, cap, amp, ncc, seeds, support[idx], max_move=1.5 * r)
         if len(found):
@@ -803,14 +814,10 @@ class _RobotFinder:
         mx, my, _ = _cap_moment(dv, px, py, self.r)
         return np.arctan2(my, mx)
 
-    def _accept(self, c_fit, cap_fit, amp, ncc, cand, support, max_move: float | None = None):
-        """Which fitted candidates are robots, and their quality in [0, 1]; a fit that moved
-        ``max_move`` px (default a radius) or more from its candidate belongs to no robot."""
-        cfg, r = self.cfg, self.r
-        h, w = self.dev.shape
-        inside = ((c_fit[:, 0] >= -0.5) & (c_fit[:, 0] <= w - 0.5) & (c_fit[:, 1] >= -0.5)
-                  & (c_fit[:, 1] <= h - 0.5))
-        moved = np.hypot(*(c_fit - cand).T) < (r if max_move is None else max_move)
+    def _contrasts(self, c_fit, cap_fit) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) cap contrast and (K,) body brightness of robots at c_fit (K, 2) px with cap
+        angles (K,) on the frame (see ``min_cap_contrast``, ``min_body_contrast``)."""
+        r = self.r
         cint = np.rint(c_fit).astype(np.int64)
         off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
         dv = self._patch(self.dev, cint)
@@ -823,6 +830,17 @@ class _RobotFinder:
         # the uncapped half's brightness, inside the refraction ring and off the terminator
         core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
         body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
+        return contrast, body
+
+    def _accept(self, c_fit, cap_fit, amp, ncc, cand, support, max_move: float | None = None):
+        """Which fitted candidates are robots, and their quality in [0, 1]; a fit that moved
+        ``max_move`` px (default a radius) or more from its candidate belongs to no robot."""
+        cfg, r = self.cfg, self.r
+        h, w = self.dev.shape
+        inside = ((c_fit[:, 0] >= -0.5) & (c_fit[:, 0] <= w - 0.5) & (c_fit[:, 1] >= -0.5)
+                  & (c_fit[:, 1] <= h - 0.5))
+        moved = np.hypot(*(c_fit - cand).T) < (r if max_move is None else max_move)
+        contrast, body = self._contrasts(c_fit, cap_fit)
         ok = (inside & moved & (contrast >= cfg.min_cap_contrast) & (body >= cfg.min_body_contrast)
               & (ncc >= cfg.min_match) & (amp > 0.3) & (amp < 3.0))
         quality = (np.clip(support, 0, 1)
