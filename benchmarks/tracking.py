@@ -322,7 +322,7 @@ def emulator_case(args):
     dt_frame = n_sub * params.dt_s
 
     def run(tracker_cls):
-        tracker = tracker_cls(cal, n_max=40, max_step_um=3.0)
+        tracker = tracker_cls(cal, n_max=40, max_step_um=3.0, search_every=args.search_every)
         cpu, searched, reasons, states = [], [], {}, []
         for k, frame in enumerate(frames):
             c0 = time.process_time()
@@ -346,7 +346,8 @@ def emulator_case(args):
         n_seen += len(r)
         n_in += len(truth)
     print(f"\nEmulator case: 30 robots (10 touching the rod) + 1 rod, {emu.shape_px[0]}x{emu.shape_px[1]} px at "
-          f"{cal.um_per_px} um/px, {len(frames)} frames ({n_actions} actions x {fpa}), Tracker(search_every=4)")
+          f"{cal.um_per_px} um/px, {len(frames)} frames ({n_actions} actions x {fpa}), Tracker(search_every="
+          f"{args.search_every})")
     loc = ~searched.astype(bool)
     ms = 1e3 * cpu
     print(f"  searched frames:       {int((~loc).sum()):4d}, CPU per frame median {np.median(ms[~loc]):.2f} ms, "
@@ -368,8 +369,8 @@ def emulator_case(args):
             warnings.simplefilter("ignore")
             per = {"old": np.zeros(len(frames)), "new": np.zeros(len(frames))}
             for rnd in range(args.rounds + 1):  # round 0 warms the caches
-                trackers = {"old": old.Tracker(cal, n_max=40, max_step_um=3.0),
-                            "new": Tracker(cal, n_max=40, max_step_um=3.0)}
+                trackers = {"old": old.Tracker(cal, n_max=40, max_step_um=3.0, search_every=args.search_every),
+                            "new": Tracker(cal, n_max=40, max_step_um=3.0, search_every=args.search_every)}
                 for k, frame in enumerate(frames):
                     for name in (("old", "new") if (k + rnd) % 2 else ("new", "old")):
                         c0 = time.process_time()
@@ -388,6 +389,29 @@ def emulator_case(args):
                                             rng200.uniform(0, np.pi))) for _ in range(5)]
         compare_detect(old, args, [(cam200.render(sc[0], sc[1]), CAL) for sc in scenes],
                        "200 robots (66 packed along the rod), 0.5 um/px")
+        # the 200-robot moving episode's loop: one action filmed 33 times
+        robots200, rods200 = scenes[0][0][None], scenes[0][1][None]
+        moving = []
+        acts = rng200.integers(0, 4, size=(1, robots200.shape[1]))
+        for _ in range(fpa):
+            moving.append(cam200.render(robots200[0], rods200[0]))
+            robots200, rods200 = step(robots200, rods200, acts, params, rng200)
+        per = {"old": 0.0, "new": 0.0}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for rnd in range(args.rounds + 1):
+                trackers = {"old": old.Tracker(CAL, n_max=220, max_step_um=3.0, keep_frames=10),
+                            "new": Tracker(CAL, n_max=220, max_step_um=3.0, keep_frames=10)}
+                for k, frame in enumerate(moving):
+                    for name in (("old", "new") if (k + rnd) % 2 else ("new", "old")):
+                        c0 = time.process_time()
+                        trackers[name].update(frame, k * dt_frame)
+                        if rnd:
+                            per[name] += time.process_time() - c0
+        n = args.rounds * len(moving)
+        print(f"    Tracker.update, {len(moving)} frames of the 200-robot moving episode (0.5 um/px): old "
+              f"{1e3 * per['old'] / n:.1f} ms, new {1e3 * per['new'] / n:.1f} ms per frame: old / new = "
+              f"{per['old'] / per['new']:.2f}")
 
 
 def compare_detect(old, args, frames_cal, what):
@@ -423,6 +447,7 @@ def main() -> None:
                    help="with --emulator-case: also time this copy of rigs/tracking.py on the same frames "
                         "(e.g. git show main:rigs/tracking.py > /tmp/old.py), alternating rounds")
     p.add_argument("--rounds", type=int, default=5, help="alternating rounds of --compare")
+    p.add_argument("--search-every", type=int, default=4, help="the emulator case's Tracker(search_every=...)")
     args = p.parse_args()
     cv2.setNumThreads(1)
     if args.emulator_case:
