@@ -432,6 +432,28 @@ def compare_detect(old, args, frames_cal, what):
           f"{1e3 * per['new'] / n:.1f} ms per frame: old / new = {per['old'] / per['new']:.2f}")
 
 
+def defocus(args):
+    """The 200-robot scene filmed with a stronger defocus blur: recall, false detections and
+    errors with the default TrackingConfig and with the body test switched off."""
+    from swarm_rl.rigs.tracking import TrackingConfig
+
+    rng = np.random.default_rng(args.seed)
+    robots, rods, packed, _ = packed_scene(rng)
+    print(f"\nDefocus: 200 robots ({packed.sum()} packed), 1 rod, 0.5 um/px")
+    for sigma in args.defocus:
+        cam = MicroscopeCamera(CAL, SHAPE, CameraConfig(defocus_sigma_um=sigma), seed=args.seed + 1)
+        frame = cam.render(robots, rods)
+        for name, cfg in (("default", TrackingConfig()), ("min_body_contrast=-2", TrackingConfig(min_body_contrast=-2.0))):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", TrackingWarning)
+                det = detect(frame, CAL, cfg)
+            r, c, d = match(robots[:, :2], det.robots_um[:, :2])
+            err = (f", position median / p95 {np.median(d):.3f} / {np.percentile(d, 95):.3f} um, heading p95 "
+                   f"{np.percentile(angle_err_deg(det.robots_um[c, 2], robots[r, 2]), 95):.1f} deg" if len(r) else "")
+            print(f"  blur sigma {sigma} um, {name:<22} recall {len(r)}/200 (packed {int(packed[r].sum())}/"
+                  f"{int(packed.sum())}), false {len(det.robots_um) - len(r)}{err}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=5, help="static frames for accuracy and timing")
@@ -448,6 +470,8 @@ def main() -> None:
                         "(e.g. git show main:rigs/tracking.py > /tmp/old.py), alternating rounds")
     p.add_argument("--rounds", type=int, default=5, help="alternating rounds of --compare")
     p.add_argument("--search-every", type=int, default=4, help="the emulator case's Tracker(search_every=...)")
+    p.add_argument("--defocus", type=float, nargs="+", metavar="SIGMA_UM", default=None,
+                   help="only: the 200-robot scene at these defocus blurs (um), default config and body test off")
     args = p.parse_args()
     cv2.setNumThreads(1)
     if args.emulator_case:
@@ -458,6 +482,9 @@ def main() -> None:
     print(f"rig vision benchmark: {SHAPE[0]}x{SHAPE[1]} px at {CAL.um_per_px} um/px, cv2 threads "
           f"{cv2.getNumThreads()}, OpenCV {cv2.__version__}")
     print(f"camera: {dataclasses.asdict(CameraConfig())}")
+    if args.defocus:
+        defocus(args)
+        return
     rng = np.random.default_rng(args.seed)
     cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
     robots, rods, _, _ = packed_scene(rng)
