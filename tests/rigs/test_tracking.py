@@ -358,7 +358,7 @@ def test_a_robot_that_leaves_its_patch_makes_the_tracker_search():
 
 
 @pytest.mark.parametrize("change,why", [("dim", "illumination"), ("no rod", "a rod"),
-                                        ("crop", "shape")])
+                                        ("crop", "shape"), ("black", "unreadable")])
 def test_tracker_searches_when_the_frame_changes(change, why):
     cam = MicroscopeCamera(CAL, SHAPE, seed=12)
     tracker = Tracker(CAL, n_max=6, max_step_um=3.0, search_every=10)
@@ -369,10 +369,16 @@ def test_tracker_searches_when_the_frame_changes(change, why):
         frame = (frame * 0.8).astype(np.uint8)
     elif change == "crop":
         frame = np.ascontiguousarray(frame[:-8])
-    s = tracker.update(frame, 0.3)
+    elif change == "black":
+        frame = np.zeros_like(frame)
+    if change == "black":  # the search says why it finds nothing
+        with pytest.warns(TrackingWarning, match="black"):
+            s = tracker.update(frame, 0.3)
+    else:
+        s = tracker.update(frame, 0.3)
     assert tracker.last_searched and why in tracker.last_fallback
-    assert s.present.sum() == 6  # the search finds them all
-    assert s.rod_present[0] == (change != "no rod")
+    assert s.present.sum() == (0 if change == "black" else 6)  # the search finds them all
+    assert s.rod_present[0] == (change not in ("no rod", "black"))
 
 
 def _crowd_at_0p6(k):
