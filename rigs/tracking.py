@@ -67,8 +67,18 @@ class TrackingConfig:
     bubble_area_robots: float = 12.0
     """A dark region larger than this many robot areas that is not rod-shaped is a bubble or
     debris: robots on or next to it are flagged low quality."""
+    defocus_sigma_um: float = 0.0
+    """Standard deviation of the frame's Gaussian blur (defocus and optics), um, as the
+    synthetic camera's ``defocus_sigma_um``. 0: the generic look of a robot in focus (a blur of
+    one pixel). A larger blur widens the fit template and the matched filter's kernels to
+    match, and the cap and body tests expect what that blurred template shows; blurs under one
+    pixel are taken as one pixel. When a frame's robots look more blurred than this setting
+    assumes, the frame gets a TrackingWarning naming the blur to set."""
 
     def __post_init__(self) -> None:
+        v = self.defocus_sigma_um
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v <= 50 and math.isfinite(v)):
+            raise ValueError(f"TrackingConfig.defocus_sigma_um must be a number in [0, 50] um, got {v!r}")
         for name in ("robot_diameter_um", "rod_length_um", "rod_width_um", "bubble_area_robots"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
@@ -107,6 +117,10 @@ class Detections:
         rod_quality: (R,) float64 in [0, 1] (low: the rod leaves the field or is hidden).
         robots_px: (K, 2) x_px, y_px of the robots (for drawing; control uses ``robots_um``).
         warnings: the messages issued for this frame.
+        blur_um: the Gaussian blur (standard deviation, um) the frame's isolated robots show, read
+            against blurred templates on frames searched as a whole (NaN on other frames or with
+            fewer than three isolated robots; one pixel for any sharper frame): the focus check
+            behind the defocus warning (see ``TrackingConfig.defocus_sigma_um``).
     """
 
     robots_um: np.ndarray
@@ -115,6 +129,7 @@ class Detections:
     rod_quality: np.ndarray
     robots_px: np.ndarray
     warnings: tuple[str, ...] = ()
+    blur_um: float = math.nan
 
     @classmethod
     def empty(cls, messages: tuple[str, ...] = ()) -> "Detections":
@@ -241,6 +256,9 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
             messages.append(f"{100 * sat:.1f}% of the pixels are saturated: lower the exposure")
     finder = _RobotFinder(dev, r_px, cfg)
     c_px, quality = finder.find()
+    blur_msg = _blur_message(finder.blur_px, finder.blur, calibration.um_per_px)
+    if blur_msg:
+        messages.append(blur_msg)
     dark = _dark_regions(dev, c_px, r_px, cfg, calibration)
     rods_px, rod_q, bubbles, rod_msgs, bubble_msgs = dark
     messages += rod_msgs
@@ -254,7 +272,29 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
         quality[edge] *= 0.5
     if memory is not None:
         memory.keep(frame, bg, dev, c_px, rods_px, rod_q, bubbles, bubble_msgs, r_px, cfg, calibration)
-    return _warn_all(_detections(c_px, quality, rods_px, rod_q, messages, cfg, calibration))
+    det = _detections(c_px, quality, rods_px, rod_q, messages, cfg, calibration)
+    det.blur_um = finder.blur_px * calibration.um_per_px
+    return _warn_all(det)
+
+
+_BLUR_WARN = 1.4  # a frame whose robots look this many times more (or less) blurred is flagged
+
+
+def _blur_message(seen_px: float, assumed_px: float, um_per_px: float) -> str | None:
+    """The defocus warning when the blur seen on the robots (px) and the one the templates assume
+    (px; 0: the generic one pixel) differ by more than _BLUR_WARN times, else None."""
+    assumed = max(assumed_px, 1.0)
+    if not math.isfinite(seen_px):
+        return None
+    seen_um, assumed_um = seen_px * um_per_px, assumed * um_per_px
+    if seen_px > _BLUR_WARN * assumed:
+        return (f"the robots look blurred by about {seen_um:.2f} um (defocused?) while the tracker "
+                f"assumes {assumed_um:.2f} um: refocus, or set TrackingConfig.defocus_sigma_um="
+                f"{seen_um:.1f}")
+    if assumed_px > 1.0 and seen_px < assumed / _BLUR_WARN:
+        return (f"the robots look sharper (blur about {seen_um:.2f} um) than TrackingConfig."
+                f"defocus_sigma_um assumes ({assumed_um:.2f} um): lower it (0 for frames in focus)")
+    return None
 
 
 def _detections(c_px, quality, rods_px, rod_q, messages, cfg: TrackingConfig, calibration: Calibration):
@@ -488,9 +528,11 @@ class _RobotFinder:
                  residual: np.ndarray | None = None):
         self.dev, self.r, self.cfg = dev, r_px, cfg
         self.pad = int(math.ceil(r_px + 2))
+        self.blur = _blur_px(cfg, r_px)  # the template's blur, px (0: the generic one)
         # local mode (:meth:`find_from`): ``dev`` holds the frame only in patches around the robots,
         # ``residual`` is a buffer of the frame's shape with the same patches copied in
         self.residual = residual
+        self.blur_px = math.nan  # the blur :meth:`find` read on the frame's robots, px
 
     def candidates_mf(self, img: np.ndarray) -> np.ndarray:
         """(C, 2) x_px, y_px of peaks of a steerable matched filter on the half-resolution
@@ -498,7 +540,7 @@ class _RobotFinder:
         best-orienting score costs three correlations."""
         h, w = img.shape
         half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-        k0, kc, ks, ideal = _steerable_kernels(0.5 * self.r)
+        k0, kc, ks, ideal = _steerable_kernels(0.5 * self.r, 0.5 * self.blur)
         c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
         cc = cv2.filter2D(half, -1, kc, borderType=cv2.BORDER_REPLICATE)
         cs = cv2.filter2D(half, -1, ks, borderType=cv2.BORDER_REPLICATE)
@@ -541,12 +583,13 @@ class _RobotFinder:
         if len(cand) == 0:
             return np.zeros((0, 3)), np.zeros(0)
         support = self._support()
-        fitter = _TemplateFit(self.dev, r, self.pad)
+        fitter = _TemplateFit(self.dev, r, self.pad, blur=self.blur)
         # two rounds: the candidates that are the strongest peak within the exclusion distance,
         # then the others that are not next to a robot found in the first round (most of those
         # are peaks on the outline of a robot found already: fitting them finds nothing)
         first = _strongest(cand, self.peak_score, _EXCLUSION * r)
         c_fit, cap_fit, amp, quality = self._fit_accept(fitter, cand[first], support[first])
+        self.blur_px = self.blur_seen()
         rest = np.flatnonzero(~first)
         if len(rest) and len(c_fit):
             rest = rest[cKDTree(c_fit).query(cand[rest], k=1)[0] > _OUTLINE * r]
@@ -554,6 +597,8 @@ class _RobotFinder:
             more = self._fit_accept(fitter, cand[rest], support[rest])
             c_fit, cap_fit, amp, quality = (np.concatenate([a, b]) for a, b in
                                             zip((c_fit, cap_fit, amp, quality), more))
+        if self.blur:
+            c_fit, cap_fit, amp, quality = self._unflip(fitter, c_fit, cap_fit, amp, quality)
         keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
         c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
         if cfg.deblend_passes:
@@ -574,7 +619,7 @@ class _RobotFinder:
         prior = prior[(prior[:, 0] > -r) & (prior[:, 0] < w - 1 + r) & (prior[:, 1] > -r) & (prior[:, 1] < h - 1 + r)]
         if len(prior) == 0:
             return np.zeros((0, 3)), np.zeros(0)
-        fitter = _TemplateFit(self.dev, r, self.pad)
+        fitter = _TemplateFit(self.dev, r, self.pad, blur=self.blur)
         c_fit, cap_fit, amp, ncc = fitter.fit(prior, self._cap_guess(self.dev, prior), iterations=2)
         c_fit, cap_fit, amp, ncc = fitter.fit(c_fit, cap_fit, iterations=2, sample=fitter.last_sample)
         ok, quality = self._accept(c_fit, cap_fit, amp, ncc, prior, self._score_at(self.dev, c_fit))
@@ -594,7 +639,7 @@ class _RobotFinder:
                 alone = miss[~near & ok[miss]]  # doubtful ones with no neighbour: as they are
                 miss = miss[near]
             if len(miss):
-                fit_new = _TemplateFit(residual, r, self.pad, fitter.template)
+                fit_new = _TemplateFit(residual, r, self.pad, blur=self.blur)
                 start = prior[miss]
                 n_c, n_cap, n_amp, n_ncc = fit_new.fit(start, self._cap_guess(residual, start))
                 n_ok, n_q = self._accept(n_c, n_cap, n_amp, n_ncc, start, self._score_at(residual, n_c))
@@ -649,7 +694,7 @@ class _RobotFinder:
         if len(c) == 0:
             return np.zeros(0)
         h, w = img.shape
-        kernels, n = _shifted_kernels(0.5 * self.r)
+        kernels, n = _shifted_kernels(0.5 * self.r, 0.5 * self.blur)
         cell = np.rint((c - 0.5) / 2.0).astype(np.int64) - n // 2  # the patch's corner
         hh, ww = h // 2, w // 2
         x, y = cell[:, 0], cell[:, 1]
@@ -666,6 +711,27 @@ class _RobotFinder:
         best = (resp[:, 0] + np.hypot(resp[:, 1], resp[:, 2])).max(axis=1)  # the score's best cell
         return best.astype(np.float64) / (2.0 * self.cfg.min_score)
 
+    def _unflip(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality):
+        """A blurred robot's cap alone looks like a robot one radius towards it whose cap faces
+        the other way: every fit (K, 2) px, cap angles (K,) is tried again from that other
+        reading, which replaces it where it is accepted and correlates better with the template.
+        -> (c, cap, amp, quality) as given, with the replaced rows."""
+        if len(c_fit) == 0:
+            return c_fit, cap_fit, amp, quality
+        ncc0 = fitter.fit(c_fit, cap_fit, iterations=0)[3]
+        alt = c_fit + self.r * np.stack([np.cos(cap_fit), np.sin(cap_fit)], -1)
+        a_c, a_cap, a_amp, a_ncc = fitter.fit(alt, cap_fit + math.pi, iterations=4)
+        ok, a_q = self._accept(a_c, a_cap, a_amp, a_ncc, alt, self._score_at(self.dev, a_c))
+        better = ok & (a_ncc > ncc0) & (np.hypot(*(a_c - c_fit).T) > 0.5 * self.r)
+        if better.any() and len(c_fit) > 1:  # not where another fit is (a neighbour facing the cap)
+            d, j = cKDTree(c_fit).query(a_c, k=2)
+            other = np.where(j[:, 0] == np.arange(len(c_fit)), d[:, 1], d[:, 0])
+            better &= other > _EXCLUSION * self.r
+        c_fit, cap_fit, amp, quality = c_fit.copy(), cap_fit.copy(), amp.copy(), quality.copy()
+        c_fit[better], cap_fit[better], amp[better], quality[better] = (
+            a_c[better], a_cap[better], a_amp[better], a_q[better])
+        return c_fit, cap_fit, amp, quality
+
     def _fit_accept(self, fitter: "_TemplateFit", cand: np.ndarray, support: np.ndarray):
         """Fit candidates (C, 2) px on the frame -> the accepted ones' (c, cap, amp, quality)."""
         if len(cand) == 0:
@@ -677,7 +743,36 @@ class _RobotFinder:
         c_fit, cap_fit, amp, ncc = fitter.fit(c_fit[hopeful], cap_fit[hopeful], iterations=2,
                                               sample=fitter.last_sample[hopeful])
         ok, quality = self._accept(c_fit, cap_fit, amp, ncc, cand, support)
+        self.last_fits = c_fit, ncc, fitter.last_sample
         return c_fit[ok], cap_fit[ok], amp[ok], quality[ok]
+
+    def blur_seen(self) -> float:
+        """The blur (px) of the template family that correlates best, on average, with the
+        isolated candidates of the last :meth:`_fit_accept` (accepted or not: a blurred frame's
+        robots fail the tests of a sharp template) that the template fitted well; NaN for fewer
+        than three. Fitted at the poses the current template found."""
+        c, ncc, sample = self.last_fits
+        alone = _isolated(c, 2.5 * self.r)
+        use = np.flatnonzero((ncc >= self.cfg.min_match) & alone)
+        if len(use) < 3:  # a strong blur: the fits that were hopeful
+            use = np.flatnonzero(alone)
+        if len(use) < 3:
+            return math.nan
+        use = use[np.argsort(-ncc[use], kind="stable")[:64]]
+        m = _fit_grid(float(self.r), self.pad)[7][4]
+        sv = sample[use][:, m].astype(np.float64)
+        sv -= sv.mean(axis=1, keepdims=True)
+        norm = np.sqrt((sv * sv).sum(axis=1))
+        score = []
+        for b in _BLUR_FAMILY:  # over the family's few templates
+            tc = _fit_grid(float(self.r), self.pad, float(b))[7][5]
+            score.append(((sv @ tc) / np.maximum(norm * math.sqrt(float(tc @ tc)), 1e-12)).mean())
+        k = int(np.argmax(score))
+        if 0 < k < len(score) - 1:  # the parabola's peak through the best three
+            den = score[k - 1] - 2 * score[k] + score[k + 1]
+            step = 0.5 * (score[k - 1] - score[k + 1]) / den if den < 0 else 0.0
+            return float(_BLUR_FAMILY[k] + np.clip(step, -0.5, 0.5) * (_BLUR_FAMILY[1] - _BLUR_FAMILY[0]))
+        return float(_BLUR_FAMILY[k])
 
     def _deblend(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality):
         """Explain away what is found: robots hidden in crowds stand out in the frame minus the
@@ -700,7 +795,7 @@ class _RobotFinder:
                 new, support_new = new[far], self._support()[far]
             if len(new) == 0:
                 break
-            fit_new = _TemplateFit(residual, r, self.pad, fitter.template)
+            fit_new = _TemplateFit(residual, r, self.pad, blur=self.blur)
             n_c, n_cap, n_amp, n_ncc = fit_new.fit(new, self._cap_guess(residual, new))
             n_ok, n_q = self._accept(n_c, n_cap, n_amp, n_ncc, new, support_new)
             # (in the first pass: later ones look only next to the robots the last one added)
@@ -770,7 +865,7 @@ class _RobotFinder:
                 partners[at + a, :len(mates)] = mates
             at += len(m)
         seeds = cand[idx]
-        fit_g = _TemplateFit(residual, r, self.pad, fitter.template)
+        fit_g = _TemplateFit(residual, r, self.pad, blur=self.blur)
         c, cap, amp, ncc = fit_g.fit(seeds, self._cap_guess(residual, seeds), iterations=4, partners=partners)
         # four steps tell some non-robots apart: the others go on with the group mates that are left
         hopeful = ((ncc >= self.cfg.min_match - 0.25) & (amp > 0.2) & (amp < 4.0)
@@ -823,14 +918,7 @@ class _RobotFinder:
         dv = self._patch(self.dev, cint)
         px = off[None, None, :] + (cint[:, 0] - c_fit[:, 0]).astype(np.float32)[:, None, None]
         py = off[None, :, None] + (cint[:, 1] - c_fit[:, 1]).astype(np.float32)[:, None, None]
-        mx, my, _ = _cap_moment(dv, px, py, r)
-        # first moment of a half-disc split: (contrast / 2) * 4 (r - 1) / (3 pi)
-        contrast = np.hypot(mx, my) / (2.0 * (r - 1.0) / (3.0 * math.pi))
-        ux, uy = np.cos(cap_fit)[:, None, None], np.sin(cap_fit)[:, None, None]
-        # the uncapped half's brightness, inside the refraction ring and off the terminator
-        core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
-        body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
-        return contrast, body
+        return _contrast_body(dv, px, py, cap_fit, r)
 
     def _accept(self, c_fit, cap_fit, amp, ncc, cand, support, max_move: float | None = None):
         """Which fitted candidates are robots, and their quality in [0, 1]; a fit that moved
@@ -841,20 +929,27 @@ class _RobotFinder:
                   & (c_fit[:, 1] <= h - 0.5))
         moved = np.hypot(*(c_fit - cand).T) < (r if max_move is None else max_move)
         contrast, body = self._contrasts(c_fit, cap_fit)
-        ok = (inside & moved & (contrast >= cfg.min_cap_contrast) & (body >= cfg.min_body_contrast)
+        min_cap, min_body = cfg.min_cap_contrast, cfg.min_body_contrast
+        if self.blur:  # what the blurred template shows instead of the generic one
+            cap_ratio, body_drop = _blur_expectation(float(r), self.pad, self.blur)
+            min_cap = min_cap * cap_ratio
+            min_body = min_body - amp * body_drop
+        ok = (inside & moved & (contrast >= min_cap) & (body >= min_body)
               & (ncc >= cfg.min_match) & (amp > 0.3) & (amp < 3.0))
         quality = (np.clip(support, 0, 1)
-                   * np.clip(contrast / (2.0 * max(cfg.min_cap_contrast, 1e-9)), 0, 1)
+                   * np.clip(contrast / (2.0 * max(min_cap, 1e-9)), 0, 1)
                    * np.clip((ncc - cfg.min_match) / max(1.0 - cfg.min_match, 1e-9) * 2.0, 0, 1))
         return ok, quality
 
 
 @functools.lru_cache(maxsize=8)
-def _steerable_kernels(r: float):
-    """Correlation kernels (float32, odd size) of the generic robot of radius r px: its
-    rotation average (zero mean), its first angular harmonic (cos and sin parts), and the
-    score an ideal robot gets."""
-    pad = int(math.ceil(r + 1.5))
+def _steerable_kernels(r: float, blur: float = 0.0):
+    """Correlation kernels (float32, odd size) of the generic robot of radius r px (blurred to
+    a total blur of ``blur`` px when that exceeds the generic look's half pixel): its rotation
+    average (zero mean), its first angular harmonic (cos and sin parts), and the score an
+    ideal robot gets."""
+    extra = math.sqrt(max(blur * blur - 0.25, 0.0)) if blur > 0.5 else 0.0  # beyond the generic look
+    pad = int(math.ceil(r + 1.5 + 2.0 * extra))
     up = 4
     k = (np.arange(-pad * up - up // 2, pad * up + up // 2 + 1) / up).astype(np.float32)
     u, v = np.meshgrid(k, k, indexing="xy")
@@ -865,7 +960,12 @@ def _steerable_kernels(r: float):
     t0 = inside * (-0.2 - 0.3 * np.exp(-0.5 * ((d - r + 0.45) / 0.3) ** 2))
     t1 = inside * (-0.8 * 0.5 * np.pi / 2) * np.sin(np.minimum(d / max(r - 0.5, 1e-6), 1.0) * np.pi / 2)
     n = 2 * pad + 1
-    small = lambda a: cv2.resize(a.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
+    if extra:
+        blur_up = lambda a: cv2.GaussianBlur(a.astype(np.float32), (0, 0), extra * up,
+                                             borderType=cv2.BORDER_CONSTANT)
+    else:
+        blur_up = lambda a: a
+    small = lambda a: cv2.resize(blur_up(a).astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
     k0 = small(t0)
     k0 -= k0.mean()
     kc, ks = small(t1 * np.cos(phi)), small(t1 * np.sin(phi))
@@ -874,11 +974,11 @@ def _steerable_kernels(r: float):
 
 
 @functools.lru_cache(maxsize=8)
-def _shifted_kernels(r: float) -> tuple[np.ndarray, int]:
+def _shifted_kernels(r: float, blur: float = 0.0) -> tuple[np.ndarray, int]:
     """((n * n, 27) float32, n): the steerable kernels of :func:`_steerable_kernels` (divided by
     the ideal score) placed at each cell of the 3 x 3 block in the middle of an (n, n) patch,
     columns ordered (kernel, cell): one product gives the three responses at the nine cells."""
-    k0, kc, ks, ideal = _steerable_kernels(r)
+    k0, kc, ks, ideal = _steerable_kernels(r, blur)
     m = k0.shape[0]
     n = m + 2
     out = np.zeros((3, 9, n, n), np.float32)
@@ -891,9 +991,41 @@ def _shifted_kernels(r: float) -> tuple[np.ndarray, int]:
     return out, n
 
 
+_BLUR_FAMILY = np.arange(1.0, 6.01, 0.5)  # template blurs (px) a frame's blur is read against
 _EXCLUSION = 1.5  # two robots are never closer than this many radii (they would overlap)
 _REVEAL = 3.5  # a robot taken out of the residual reveals what it hid within this many radii
 _OUTLINE = 1.2  # matched-filter peaks this close to a robot's centre (radii) are on its outline
+
+
+def _contrast_body(dv, px, py, cap, r):
+    """(K,) cap contrast and (K,) body brightness of the patches dv (K, P, P) (I / I0 - 1) whose
+    pixels lie at px, py (K, P, P) px from the robots' centres, cap angles cap (K,)."""
+    mx, my, _ = _cap_moment(dv, px, py, r)
+    # first moment of a half-disc split: (contrast / 2) * 4 (r - 1) / (3 pi)
+    contrast = np.hypot(mx, my) / (2.0 * (r - 1.0) / (3.0 * math.pi))
+    ux, uy = np.cos(cap)[:, None, None], np.sin(cap)[:, None, None]
+    # the uncapped half's brightness, inside the refraction ring and off the terminator
+    core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
+    body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
+    return contrast, body
+
+
+def _blur_px(cfg: TrackingConfig, r_px: float) -> float:
+    """The template's blur in px for ``defocus_sigma_um`` (0: the generic template's own)."""
+    blur = cfg.defocus_sigma_um * r_px / (0.5 * cfg.robot_diameter_um)
+    return blur if blur > 1.0 else 0.0
+
+
+@functools.lru_cache(maxsize=8)
+def _blur_expectation(r: float, pad: int, blur: float) -> tuple[float, float]:
+    """What the template blurred by ``blur`` px shows next to the generic one: (the ratio of their
+    cap contrasts, how much darker its body is at amplitude 1) as :func:`_contrast_body` reads them."""
+    k = np.arange(-pad, pad + 1, dtype=np.float32)
+    px, py = np.meshgrid(k, k, indexing="xy")
+    looks = [_contrast_body(_fit_grid(r, pad, b)[6][None], px[None], py[None], np.zeros(1), r)
+             for b in (0.0, blur)]
+    (c0, b0), (c1, b1) = ((float(c[0]), float(b[0])) for c, b in looks)
+    return c1 / c0, b0 - b1
 
 
 def _isolated(c: np.ndarray, dist: float) -> np.ndarray:
@@ -904,13 +1036,14 @@ def _isolated(c: np.ndarray, dist: float) -> np.ndarray:
     return d[:, 1] > dist
 
 
-@functools.lru_cache(maxsize=8)
-def _fit_grid(r: float, pad: int):
+@functools.lru_cache(maxsize=32)
+def _fit_grid(r: float, pad: int, blur: float = 0.0):
     """The fit's fixed arrays for robots of radius r px in (P, P) windows, P = 2 pad + 1 (read-only):
     u, v (P, P) px offsets (u along columns); window (P, P) weights; in (M,) flat indices of the
     pixels the window weighs (about half of the square); uf, vf (M,) their offsets; the generic
     template (P, P) (a blurred disc: dark cap on the +u half, slightly bright body, dark refraction
-    ring); and that template's Jacobian terms (see :func:`_fit_jacobian`)."""
+    ring; blurred by ``blur`` px where that exceeds its generic one pixel); and that template's
+    Jacobian terms (see :func:`_fit_jacobian`)."""
     k = np.arange(-pad, pad + 1, dtype=np.float32)
     u, v = np.meshgrid(k, k, indexing="xy")
     d = np.sqrt(u ** 2 + v ** 2)
@@ -924,7 +1057,11 @@ def _fit_grid(r: float, pad: int):
     inside = np.clip((r - dd) * up + 0.5, 0, 1)
     cap = np.clip(0.5 + uu * up, 0, 1)
     t = inside * (-0.6 * cap + 0.2 * (1 - cap) - 0.3 * np.exp(-0.5 * ((dd - r + 0.9) / 0.6) ** 2))
-    t = cv2.GaussianBlur(t, (0, 0), 1.0 * up)
+    if blur > 1.0:  # drawn on a grid wide enough for the blur's tails, then cut to the window
+        m = int(math.ceil(3.0 * blur)) * up
+        t = cv2.GaussianBlur(np.pad(t, m), (0, 0), blur * up, borderType=cv2.BORDER_CONSTANT)[m:-m, m:-m]
+    else:
+        t = cv2.GaussianBlur(t, (0, 0), 1.0 * up)
     n = 2 * pad + 1
     template = cv2.resize(t, (n, n), interpolation=cv2.INTER_AREA).astype(np.float32)
     out = (u, v, window, inside_w, uf, vf, template)
@@ -956,9 +1093,10 @@ class _TemplateFit:
     """Gauss-Newton fit of a robot template (in the robot's frame: cap along +u) to every
     candidate at once: centre, cap angle, contrast and offset; robust to neighbours' pixels."""
 
-    def __init__(self, dev: np.ndarray, r: float, pad: int, template: np.ndarray | None = None):
+    def __init__(self, dev: np.ndarray, r: float, pad: int, template: np.ndarray | None = None,
+                 blur: float = 0.0):
         self.dev, self.r, self.pad = dev, r, pad
-        grid = _fit_grid(float(r), int(pad))
+        grid = _fit_grid(float(r), int(pad), float(blur))
         self.u, self.v, self.window, self._in, self.uf, self.vf = grid[:6]
         self.template = grid[6] if template is None else template
         # the template's terms of the normal equations: shared while the template is the generic one
