@@ -603,6 +603,8 @@ class _RobotFinder:
         c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
         if cfg.deblend_passes:
             c_fit, cap_fit, amp, quality = self._deblend(fitter, c_fit, cap_fit, amp, quality)
+        if self.blur and cfg.deblend_passes:
+            c_fit, cap_fit, amp, quality = self._unflip_deblended(fitter, c_fit, cap_fit, amp, quality)
         heading = cap_fit + math.pi if cfg.cap_trails else cap_fit
         heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
         return np.stack([c_fit[:, 0], c_fit[:, 1], heading], -1), quality
@@ -731,6 +733,31 @@ class _RobotFinder:
         c_fit[better], cap_fit[better], amp[better], quality[better] = (
             a_c[better], a_cap[better], a_amp[better], a_q[better])
         return c_fit, cap_fit, amp, quality
+
+    def _unflip_deblended(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality):
+        """:meth:`_unflip` for robots in crowds, on the frame minus their neighbours: the other
+        reading replaces a crowded fit where it is accepted, correlates better, and lands clear
+        of the other robots. -> (c, cap, amp, quality)."""
+        r = self.r
+        crowded = np.flatnonzero(~_isolated(c_fit, 2.2 * r))
+        if len(crowded) == 0:
+            return c_fit, cap_fit, amp, quality
+        residual = self.dev.copy()
+        fitter.subtract(residual, c_fit, cap_fit, amp)
+        c, a, m = c_fit[crowded], cap_fit[crowded], amp[crowded]
+        ncc0 = fitter.fit_deblended(residual, c, a, m, iterations=0)[3]
+        alt = c + r * np.stack([np.cos(a), np.sin(a)], -1)
+        a_c, a_cap, a_amp, a_ncc = fitter.fit_deblended(residual, c, a, m, iterations=4,
+                                                        start=(alt, a + math.pi))
+        ok, a_q = self._accept(a_c, a_cap, a_amp, a_ncc, alt, self._score_at(self.dev, a_c))
+        d, j = cKDTree(c_fit).query(a_c, k=2)
+        other = np.where(j[:, 0] == crowded, d[:, 1], d[:, 0])
+        better = ok & (a_ncc > ncc0) & (np.hypot(*(a_c - c).T) > 0.5 * r) & (other > _EXCLUSION * r)
+        c_fit, cap_fit, amp, quality = c_fit.copy(), cap_fit.copy(), amp.copy(), quality.copy()
+        i = crowded[better]
+        c_fit[i], cap_fit[i], amp[i], quality[i] = a_c[better], a_cap[better], a_amp[better], a_q[better]
+        keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
+        return c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
 
     def _fit_accept(self, fitter: "_TemplateFit", cand: np.ndarray, support: np.ndarray):
         """Fit candidates (C, 2) px on the frame -> the accepted ones' (c, cap, amp, quality)."""
@@ -1103,6 +1130,7 @@ class _TemplateFit:
         self._jac = grid[7] if template is None or template is grid[6] else _fit_jacobian(
             self.template, self.u, self.v, self._in, self.window)
         self._own = np.zeros(0)  # amplitudes of the robots whose own template is put back (deblended)
+        self._own_pose = None  # where those templates were, (c (K, 2), angle (K,)), if not the start
 
     def _sample(self, c: np.ndarray, angle: np.ndarray) -> np.ndarray:
         """(K, M) the frame at the window's pixels of every robot's rotated grid."""
@@ -1159,16 +1187,20 @@ class _TemplateFit:
             if ax < bx and ay < by:
                 img[ay:by, ax:bx] -= sprites[i, ay - y0:by - y0, ax - x0:bx - x0]
 
-    def fit_deblended(self, residual, c, angle, amp, iterations: int = 2):
+    def fit_deblended(self, residual, c, angle, amp, iterations: int = 2, start=None):
         """Refit robots on ``residual`` (the frame minus every robot's fitted template, theirs
-        included): each one's own template is put back while it is fitted."""
+        included): each one's own template is put back while it is fitted. ``start``: (c, angle)
+        to start the fits from instead of the robots' own (K, 2) px and (K,) rad."""
         saved = self.dev
         self.dev = residual
         self._own = amp
+        self._own_pose = (c, angle)
         try:
-            return self.fit(c, angle, iterations, add_own=True)
+            c_s, a_s = (c, angle) if start is None else start
+            return self.fit(c_s, a_s, iterations, add_own=True)
         finally:
             self.dev = saved
+            self._own_pose = None
 
     def fit(self, c: np.ndarray, angle: np.ndarray, iterations: int = 4, add_own: bool = False,
             sample: np.ndarray | None = None, partners: np.ndarray | None = None):
@@ -1186,7 +1218,8 @@ class _TemplateFit:
         robust = np.ones((k, t.size), np.float32)
         tf = t
         own = self._own.copy() if add_own else None
-        c0, a0 = c.copy(), angle.copy()
+        c0, a0 = (c.copy(), angle.copy()) if self._own_pose is None or not add_own else (
+            np.asarray(self._own_pose[0], np.float64), np.asarray(self._own_pose[1], np.float64))
         for it in range(iterations):
             s = self._sample(c, angle) if it > 0 or sample is None else sample
             if own is not None:  # the robot's own template was taken out with the others: put it back

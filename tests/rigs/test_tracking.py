@@ -1,6 +1,8 @@
 """Detection accuracy on synthetic frames of known truth, identities, and every bad input."""
 
 
+import warnings
+
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
@@ -488,3 +490,86 @@ def test_touching_robots_the_matched_filter_merges_are_found_by_a_joint_fit(seed
     alone = detect(frame, cal)
     r_alone = _match(robots, alone.robots_um)[0]
     assert first[r_alone].sum() < first.sum()
+
+
+# ------------------------------------------------------------------------------ defocus
+def _apart_scene(rng):
+    """The 12 robots of :func:`_scene` with none touching (every one apart from the others), and its rod."""
+    g = np.stack(np.meshgrid([-45.0, -20.0, 5.0, 30.0], [50.0, 25.0, 0.0]), -1).reshape(-1, 2)
+    xy = g + rng.uniform(-2, 2, g.shape)
+    return np.c_[xy, rng.uniform(-np.pi, np.pi, len(xy))], np.array([[0.0, -35.0, 0.15]])
+
+
+@pytest.mark.parametrize("value", [-0.1, float("nan"), float("inf"), True, "1.0", 51.0])
+def test_defocus_setting_is_validated(value):
+    with pytest.raises(ValueError, match="defocus_sigma_um"):
+        TrackingConfig(defocus_sigma_um=value)
+
+
+def test_defocused_frames_are_flagged_with_the_setting_to_raise():
+    rng = np.random.default_rng(11)
+    robots, rods = _apart_scene(rng)
+    sharp = MicroscopeCamera(CAL, SHAPE, seed=3).render(robots, rods)  # the camera's focus: 0.6 um
+    blurred = MicroscopeCamera(CAL, SHAPE, CameraConfig(defocus_sigma_um=1.0), seed=3).render(robots, rods)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TrackingWarning)  # a frame in focus gets no warning at all
+        det = detect(sharp, CAL)
+    assert det.blur_um <= 0.6  # the family's sharpest template is one pixel (0.5 um) here
+    with pytest.warns(TrackingWarning, match=r"defocus_sigma_um=(0\.9|1\.0|1\.1)"):
+        det = detect(blurred, CAL)
+    assert abs(det.blur_um - 1.0) < 0.15  # the estimate read 0.91-1.0 um on the benchmark's scenes
+    assert len(det.robots_um) < len(robots) // 2  # what the flag is for: the sharp template misses them
+
+
+def test_a_blur_setting_larger_than_the_frame_shows_is_flagged():
+    rng = np.random.default_rng(12)
+    robots, rods = _apart_scene(rng)
+    sharp = MicroscopeCamera(CAL, SHAPE, seed=4).render(robots, rods)
+    with pytest.warns(TrackingWarning, match="sharper"):
+        detect(sharp, CAL, TrackingConfig(defocus_sigma_um=1.5))
+
+
+def test_blurs_under_a_pixel_read_frames_as_the_default():
+    rng = np.random.default_rng(13)
+    robots, rods = _scene(rng)
+    frame = MicroscopeCamera(CAL, SHAPE, seed=5).render(robots, rods)
+    a, b = detect(frame, CAL), detect(frame, CAL, TrackingConfig(defocus_sigma_um=0.4))  # 0.8 px
+    assert np.array_equal(a.robots_um, b.robots_um) and np.array_equal(a.robot_quality, b.robot_quality)
+
+
+@pytest.mark.parametrize("sigma_um", [1.0, 1.5])
+def test_the_matching_blur_setting_finds_defocused_robots(sigma_um):
+    rng = np.random.default_rng(14)
+    cam = MicroscopeCamera(CAL, SHAPE, CameraConfig(defocus_sigma_um=sigma_um), seed=6)
+    cfg = TrackingConfig(defocus_sigma_um=sigma_um)
+    pos = []
+    for _ in range(2):
+        robots, rods = _apart_scene(rng)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", TrackingWarning)  # matched: no defocus (or other) warning
+            det = detect(cam.render(robots, rods), CAL, cfg)
+        r, c, d = _match(robots, det.robots_um)
+        assert len(r) == len(robots) and len(det.robots_um) == len(robots)  # recall 1, no false ones
+        e = np.degrees(np.abs(np.angle(np.exp(1j * (det.robots_um[c, 2] - robots[r, 2])))))
+        assert e.max() < 15.0  # the issue's heading p95 bound
+        assert len(det.rods_um) == 1 and np.hypot(*(det.rods_um[0, :2] - rods[0, :2])) < 0.3  # rod-centre bound
+        pos += list(d)
+    assert np.median(pos) < 0.1 and np.max(pos) < 0.3  # the issue's position bounds (median, p95)
+
+
+def test_tracker_follows_defocused_robots_between_searches():
+    rng = np.random.default_rng(15)
+    robots, rods = _apart_scene(rng)
+    cam = MicroscopeCamera(CAL, SHAPE, CameraConfig(defocus_sigma_um=1.0), seed=7)
+    tracker = Tracker(CAL, n_max=16, max_step_um=2.0, config=TrackingConfig(defocus_sigma_um=1.0))
+    local = 0
+    for k in range(6):
+        moved = robots.copy()
+        moved[:, :2] += 0.4 * k * np.c_[np.cos(robots[:, 2]), np.sin(robots[:, 2])]
+        state = tracker.update(cam.render(moved, rods), float(k))
+        local += tracker.last_searched is False
+        slots = np.flatnonzero(state.present)
+        assert len(slots) == len(robots)
+        r, c, d = _match(moved, state.robots_um[slots])
+        assert len(r) == len(robots) and d.max() < 0.3  # the issue's position p95 bound
+    assert local >= 3  # most frames between searches were fitted locally, not searched
