@@ -605,6 +605,9 @@ class _RobotFinder:
             c_fit, cap_fit, amp, quality = self._deblend(fitter, c_fit, cap_fit, amp, quality)
         if self.blur and cfg.deblend_passes:
             c_fit, cap_fit, amp, quality = self._unflip_deblended(fitter, c_fit, cap_fit, amp, quality)
+        if cfg.deblend_passes:
+            residual = None if self.blur else self.last_residual  # (the unflipping moved fits)
+            c_fit, cap_fit, amp, quality = self._split_merged(fitter, c_fit, cap_fit, amp, quality, residual)
         heading = cap_fit + math.pi if cfg.cap_trails else cap_fit
         heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
         return np.stack([c_fit[:, 0], c_fit[:, 1], heading], -1), quality
@@ -734,6 +737,56 @@ class _RobotFinder:
             a_c[better], a_cap[better], a_amp[better], a_q[better])
         return c_fit, cap_fit, amp, quality
 
+    def _split_merged(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality, residual=None):
+        """One template fitted across two touching robots: a crowded fit that correlates poorly
+        on the frame minus its neighbours is fitted again as two robots (seeded a radius either
+        side of it, along four directions, fitted jointly on the frame minus the others); the
+        best pair replaces it where both pass the usual tests, stay clear of the other robots
+        and correlate better than the one fit did. ``residual``: the frame minus every fit's
+        template, if at hand. -> (c, cap, amp, quality)."""
+        r = self.r
+        crowded = np.flatnonzero(~_isolated(c_fit, 2.2 * r))
+        if len(crowded) == 0:
+            return c_fit, cap_fit, amp, quality
+        if residual is None:
+            residual = self.dev.copy()
+            fitter.subtract(residual, c_fit, cap_fit, amp)
+        ncc1 = fitter.fit_deblended(residual, c_fit[crowded], cap_fit[crowded], amp[crowded], iterations=0)[3]
+        doubt = crowded[ncc1 < _SPLIT_NCC]
+        if len(doubt) == 0:
+            return c_fit, cap_fit, amp, quality
+        ncc_one = ncc1[ncc1 < _SPLIT_NCC]
+        n, nd = len(doubt), len(_SPLIT_DIRECTIONS)
+        e = np.stack([np.cos(_SPLIT_DIRECTIONS), np.sin(_SPLIT_DIRECTIONS)], -1)  # (D, 2)
+        centre = np.repeat(c_fit[doubt], nd, axis=0)  # rows (robot, direction), then the pair's two
+        offset = r * np.tile(e, (n, 1))
+        seeds = np.concatenate([centre + offset, centre - offset])  # (2 n D, 2)
+        rows = n * nd
+        partners = np.r_[np.arange(rows) + rows, np.arange(rows)][:, None]
+        own = np.tile(np.repeat(doubt, nd), 2)
+        p_c, p_cap, p_amp, p_ncc = fitter.fit_deblended(
+            residual, c_fit[own], cap_fit[own], amp[own], iterations=6,
+            start=(seeds, self._cap_guess(self.dev, seeds)), partners=partners)
+        ok, p_q = self._accept(p_c, p_cap, p_amp, p_ncc, seeds, self._score_at(self.dev, p_c))
+        others = cKDTree(c_fit)
+        d, j = others.query(p_c, k=2)
+        clear = np.where(j[:, 0] == own, d[:, 1], d[:, 0]) > _EXCLUSION * r
+        good = ok & clear
+        pair_ok = (good[:rows] & good[rows:]
+                   & (np.hypot(*(p_c[:rows] - p_c[rows:]).T) > _EXCLUSION * r)).reshape(n, nd)
+        pair_ncc = np.where(pair_ok, 0.5 * (p_ncc[:rows] + p_ncc[rows:]).reshape(n, nd), -np.inf)
+        best = np.argmax(pair_ncc, axis=1)
+        split = pair_ncc[np.arange(n), best] > ncc_one
+        if not split.any():
+            return c_fit, cap_fit, amp, quality
+        pick = np.flatnonzero(split) * nd + best[split]  # the rows of the pairs kept
+        pick = np.r_[pick, pick + rows]
+        keep = np.setdiff1d(np.arange(len(c_fit)), doubt[split])
+        c_fit, cap_fit = np.r_[c_fit[keep], p_c[pick]], np.r_[cap_fit[keep], p_cap[pick]]
+        amp, quality = np.r_[amp[keep], p_amp[pick]], np.r_[quality[keep], p_q[pick]]
+        keep = _suppress_duplicates(c_fit, quality, _EXCLUSION * r)
+        return c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
+
     def _unflip_deblended(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality):
         """:meth:`_unflip` for robots in crowds, on the frame minus their neighbours: the other
         reading replaces a crowded fit where it is accepted, correlates better, and lands clear
@@ -854,6 +907,7 @@ class _RobotFinder:
                 fitter.subtract(residual, c_fit[gone], cap_fit[gone], amp[gone], sign=-1.0)
                 c_fit, cap_fit, amp, quality = c_fit[keep], cap_fit[keep], amp[keep], quality[keep]
                 focus = focus[keep]
+        self.last_residual = residual  # the frame minus the templates of the robots returned
         return c_fit, cap_fit, amp, quality
 
     def _fit_groups(self, residual, fitter: "_TemplateFit", cand, support, found):
@@ -1018,6 +1072,8 @@ def _shifted_kernels(r: float, blur: float = 0.0) -> tuple[np.ndarray, int]:
     return out, n
 
 
+_SPLIT_NCC = 0.93  # a crowded robot fitted this poorly on the frame minus its neighbours may be two
+_SPLIT_DIRECTIONS = np.arange(4) * (np.pi / 4)  # the axes along which such a fit is split in two
 _BLUR_FAMILY = np.arange(1.0, 6.01, 0.5)  # template blurs (px) a frame's blur is read against
 _EXCLUSION = 1.5  # two robots are never closer than this many radii (they would overlap)
 _REVEAL = 3.5  # a robot taken out of the residual reveals what it hid within this many radii
@@ -1187,17 +1243,18 @@ class _TemplateFit:
             if ax < bx and ay < by:
                 img[ay:by, ax:bx] -= sprites[i, ay - y0:by - y0, ax - x0:bx - x0]
 
-    def fit_deblended(self, residual, c, angle, amp, iterations: int = 2, start=None):
+    def fit_deblended(self, residual, c, angle, amp, iterations: int = 2, start=None, partners=None):
         """Refit robots on ``residual`` (the frame minus every robot's fitted template, theirs
         included): each one's own template is put back while it is fitted. ``start``: (c, angle)
-        to start the fits from instead of the robots' own (K, 2) px and (K,) rad."""
+        to start the fits from instead of the robots' own (K, 2) px and (K,) rad; ``partners``:
+        as in :meth:`fit`."""
         saved = self.dev
         self.dev = residual
         self._own = amp
         self._own_pose = (c, angle)
         try:
             c_s, a_s = (c, angle) if start is None else start
-            return self.fit(c_s, a_s, iterations, add_own=True)
+            return self.fit(c_s, a_s, iterations, add_own=True, partners=partners)
         finally:
             self.dev = saved
             self._own_pose = None

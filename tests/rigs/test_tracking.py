@@ -492,6 +492,23 @@ def test_touching_robots_the_matched_filter_merges_are_found_by_a_joint_fit(seed
     assert first[r_alone].sum() < first.sum()
 
 
+@pytest.mark.parametrize("seed", [25, 43])
+def test_one_fit_across_two_touching_robots_is_split_in_two(seed, monkeypatch):
+    """Scenes (fixed seeds) where one template is fitted across two touching robots and passes
+    the tests: the split of poorly correlating crowded fits finds both, with no false one."""
+    cal = Calibration(0.5, offset_um=(-96.0, 96.0))
+    robots, rods, _ = _rows_along_a_rod(seed)
+    frame = MicroscopeCamera(cal, (384, 384), seed=seed).render(robots, rods)
+    det = detect(frame, cal)
+    r, c, d = _match(robots, det.robots_um)
+    assert len(r) == len(robots) and len(det.robots_um) == len(robots)  # all found, none false
+    assert np.percentile(d, 95) < 0.3  # the issue's 95th-percentile bound
+    from swarm_rl.rigs import tracking
+    monkeypatch.setattr(tracking._RobotFinder, "_split_merged", lambda self, fitter, *fits: fits[:4])
+    merged = detect(frame, cal)
+    assert len(_match(robots, merged.robots_um)[0]) < len(robots)  # without the split: one is missed
+
+
 # ------------------------------------------------------------------------------ defocus
 def _apart_scene(rng):
     """The 12 robots of :func:`_scene` with none touching (every one apart from the others), and its rod."""
