@@ -20,6 +20,12 @@ those it fitted locally (patches around the tracked robots and the rod), the rea
 instead of fitting locally, and, with --compare, the same frames through another version of
 rigs/tracking.py (e.g. ``git show main:rigs/tracking.py > /tmp/old.py``) in alternating rounds,
 so that a shared machine's load hits both alike: the ratio old / new.
+
+    python benchmarks/tracking.py --defocus 0.6 1.0 1.5 [--frames 5]
+
+Defocus: the 200-robot scenes filmed with these blurs (um), read with the default TrackingConfig,
+with the body test off and with ``defocus_sigma_um`` set to the blur; the focus check's reading
+and how many frames got the defocus warning.
 """
 
 from __future__ import annotations
@@ -433,25 +439,53 @@ def compare_detect(old, args, frames_cal, what):
 
 
 def defocus(args):
-    """The 200-robot scene filmed with a stronger defocus blur: recall, false detections and
-    errors with the default TrackingConfig and with the body test switched off."""
+    """``--frames`` 200-robot scenes filmed with a stronger defocus blur: recall (isolated and
+    packed), false detections, errors and the frame's focus check (Detections.blur_um, the
+    defocus warning) with the default TrackingConfig, with the body test switched off, and with
+    ``defocus_sigma_um`` set to the camera's blur."""
     from swarm_rl.rigs.tracking import TrackingConfig
 
     rng = np.random.default_rng(args.seed)
-    robots, rods, packed, _ = packed_scene(rng)
-    print(f"\nDefocus: 200 robots ({packed.sum()} packed), 1 rod, 0.5 um/px")
+    scenes = [packed_scene(rng) for _ in range(args.frames)]
+    n_packed = sum(int(p.sum()) for _, _, p, _ in scenes)
+    n_all = 200 * len(scenes)
+    print(f"\nDefocus: {len(scenes)} scene(s) of 200 robots ({n_packed} packed in all), 1 rod, 0.5 um/px")
     for sigma in args.defocus:
         cam = MicroscopeCamera(CAL, SHAPE, CameraConfig(defocus_sigma_um=sigma), seed=args.seed + 1)
-        frame = cam.render(robots, rods)
-        for name, cfg in (("default", TrackingConfig()), ("min_body_contrast=-2", TrackingConfig(min_body_contrast=-2.0))):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", TrackingWarning)
-                det = detect(frame, CAL, cfg)
-            r, c, d = match(robots[:, :2], det.robots_um[:, :2])
-            err = (f", position median / p95 {np.median(d):.3f} / {np.percentile(d, 95):.3f} um, heading p95 "
-                   f"{np.percentile(angle_err_deg(det.robots_um[c, 2], robots[r, 2]), 95):.1f} deg" if len(r) else "")
-            print(f"  blur sigma {sigma} um, {name:<22} recall {len(r)}/200 (packed {int(packed[r].sum())}/"
-                  f"{int(packed.sum())}), false {len(det.robots_um) - len(r)}{err}")
+        frames = [cam.render(robots, rods) for robots, rods, _, _ in scenes]
+        for name, cfg in (("default", TrackingConfig()),
+                          ("min_body_contrast=-2", TrackingConfig(min_body_contrast=-2.0)),
+                          (f"defocus_sigma_um={sigma:g}", TrackingConfig(defocus_sigma_um=sigma))):
+            found = found_packed = false = false_crowd = rods_found = flagged = 0
+            dist, dist_alone, head, rod_err, blur, cpu = [], [], [], [], [], []
+            for frame, (robots, rods, packed, _) in zip(frames, scenes):
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always", TrackingWarning)
+                    c0 = time.process_time()
+                    det = detect(frame, CAL, cfg)
+                    cpu.append(time.process_time() - c0)
+                flagged += any("defocus_sigma_um" in str(w.message) for w in caught)
+                r, c, d = match(robots[:, :2], det.robots_um[:, :2])
+                found, found_packed, false = found + len(r), found_packed + int(packed[r].sum()), false + len(det.robots_um) - len(r)
+                extra = np.setdiff1d(np.arange(len(det.robots_um)), c)  # false ones: in the crowd along the rod?
+                if len(extra):
+                    near = np.hypot(*(det.robots_um[extra, None, :2] - robots[None, packed, :2]).transpose(2, 0, 1))
+                    false_crowd += int((near.min(axis=1) < 2 * D_UM).sum())
+                dist += list(d)
+                dist_alone += list(d[~packed[r]])
+                head += list(angle_err_deg(det.robots_um[c, 2], robots[r, 2]))
+                if len(det.rods_um):
+                    rods_found += 1
+                    rod_err.append(np.hypot(*(det.rods_um[0, :2] - rods[0, :2])))
+                blur.append(det.blur_um)
+            err = (f", position median / p95 {np.median(dist):.3f} / {np.percentile(dist, 95):.3f} um (isolated "
+                   f"{np.median(dist_alone):.3f} / {np.percentile(dist_alone, 95):.3f}), heading p95 "
+                   f"{np.percentile(head, 95):.1f} deg" if dist else "")
+            rod = f", rod {rods_found}/{len(scenes)}" + (f" (centre max {max(rod_err):.2f} um)" if rod_err else "")
+            print(f"  blur sigma {sigma} um, {name:<22} recall {found}/{n_all} = {100 * found / n_all:.1f}% (isolated "
+                  f"{found - found_packed}/{n_all - n_packed}, packed {found_packed}/{n_packed}), false {false} ({false_crowd} in the crowd){err}{rod}; "
+                  f"blur read {np.nanmedian(blur) if np.isfinite(blur).any() else float('nan'):.2f} um, "
+                  f"defocus warning {flagged}/{len(scenes)} frames; detect {1e3 * np.mean(cpu):.0f} ms CPU")
 
 
 def main() -> None:
@@ -471,7 +505,8 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=5, help="alternating rounds of --compare")
     p.add_argument("--search-every", type=int, default=4, help="the emulator case's Tracker(search_every=...)")
     p.add_argument("--defocus", type=float, nargs="+", metavar="SIGMA_UM", default=None,
-                   help="only: the 200-robot scene at these defocus blurs (um), default config and body test off")
+                   help="only: --frames 200-robot scenes at these defocus blurs (um): the default config, the body "
+                        "test off, and defocus_sigma_um set to the blur")
     args = p.parse_args()
     cv2.setNumThreads(1)
     if args.emulator_case:
