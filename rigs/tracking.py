@@ -589,7 +589,7 @@ class _RobotFinder:
         # are peaks on the outline of a robot found already: fitting them finds nothing)
         first = _strongest(cand, self.peak_score, _EXCLUSION * r)
         c_fit, cap_fit, amp, quality = self._fit_accept(fitter, cand[first], support[first])
-        self.blur_px = self.blur_seen()
+        self.blur_px = self.blur_seen(cand)
         rest = np.flatnonzero(~first)
         if len(rest) and len(c_fit):
             rest = rest[cKDTree(c_fit).query(cand[rest], k=1)[0] > _OUTLINE * r]
@@ -823,19 +823,28 @@ class _RobotFinder:
         c_fit, cap_fit, amp, ncc = fitter.fit(c_fit[hopeful], cap_fit[hopeful], iterations=2,
                                               sample=fitter.last_sample[hopeful])
         ok, quality = self._accept(c_fit, cap_fit, amp, ncc, cand, support)
-        self.last_fits = c_fit, ncc, fitter.last_sample
+        self.last_fits = c_fit, ncc, ok, fitter.last_sample
         return c_fit[ok], cap_fit[ok], amp[ok], quality[ok]
 
-    def blur_seen(self) -> float:
-        """The blur (px) of the template family that correlates best, on average, with the
-        isolated candidates of the last :meth:`_fit_accept` (accepted or not: a blurred frame's
-        robots fail the tests of a sharp template) that the template fitted well; NaN for fewer
-        than three. Fitted at the poses the current template found."""
-        c, ncc, sample = self.last_fits
-        alone = _isolated(c, 2.5 * self.r)
-        use = np.flatnonzero((ncc >= self.cfg.min_match) & alone)
-        if len(use) < 3:  # a strong blur: the fits that were hopeful
-            use = np.flatnonzero(alone)
+    def blur_seen(self, cand: np.ndarray) -> float:
+        """The blur (px) of the template family whose median correlation is highest over the
+        isolated robots the last :meth:`_fit_accept` accepted or, with fewer than three (a blurred
+        frame's robots fail the tests of a sharp template), over its isolated candidates the
+        template fitted well, or else all its isolated candidates; NaN for fewer than three.
+        Isolated: no matched-filter candidate (``cand`` (C, 2) px, all of the frame's) between
+        1.3 and 3 radii (nearer ones are the robot's own side peaks), so that no neighbour's
+        outline blurs the correlation. Read at the poses the current template found."""
+        c, ncc, ok, sample = self.last_fits
+        if len(c) < 3:
+            return math.nan
+        tree = cKDTree(cand)
+        alone = (np.array([len(x) for x in tree.query_ball_point(c, 3.0 * self.r)])
+                 == np.array([len(x) for x in tree.query_ball_point(c, 1.3 * self.r)]))
+        use = np.zeros(0, np.int64)
+        for pick in (ok & alone, (ncc >= self.cfg.min_match) & alone, alone):  # the first with three
+            use = np.flatnonzero(pick)
+            if len(use) >= 3:
+                break
         if len(use) < 3:
             return math.nan
         use = use[np.argsort(-ncc[use], kind="stable")[:64]]
@@ -846,7 +855,7 @@ class _RobotFinder:
         score = []
         for b in _BLUR_FAMILY:  # over the family's few templates
             tc = _fit_grid(float(self.r), self.pad, float(b))[7][5]
-            score.append(((sv @ tc) / np.maximum(norm * math.sqrt(float(tc @ tc)), 1e-12)).mean())
+            score.append(float(np.median((sv @ tc) / np.maximum(norm * math.sqrt(float(tc @ tc)), 1e-12))))
         k = int(np.argmax(score))
         if 0 < k < len(score) - 1:  # the parabola's peak through the best three
             den = score[k - 1] - 2 * score[k] + score[k + 1]

@@ -538,6 +538,19 @@ def test_defocused_frames_are_flagged_with_the_setting_to_raise():
     assert len(det.robots_um) < len(robots) // 2  # what the flag is for: the sharp template misses them
 
 
+def test_packed_robots_in_focus_are_not_flagged_as_defocused():
+    """Touching neighbours blur a robot's outline: the focus check reads isolated robots only."""
+    cal = Calibration(0.5, offset_um=(-96.0, 96.0))
+    for seed in (3, 25):
+        robots, rods, _ = _rows_along_a_rod(seed)
+        frame = MicroscopeCamera(cal, (384, 384), seed=seed).render(robots, rods)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", TrackingWarning)
+            det = detect(frame, cal)
+        assert not [w for w in caught if "defocus_sigma_um" in str(w.message)]
+        assert not det.blur_um > 0.6  # NaN (no isolated robot) or in focus
+
+
 def test_a_blur_setting_larger_than_the_frame_shows_is_flagged():
     rng = np.random.default_rng(12)
     robots, rods = _apart_scene(rng)
