@@ -523,16 +523,22 @@ class CounterfactualCredit(_RewardTransform):
             noise_keys=_np(next_tensordict.get(K.NOISE_KEY, None)))
 
     def _candidates(self, next_tensordict: TensorDictBase, touch: np.ndarray) -> np.ndarray:
+        """(B, N) bool: the robots whose removal is re-simulated, by the configured rule, less
+        the robots the boundary override moved (they stay in every re-simulated world, but
+        their reward is dropped from training, so their own removal is not worth simulating)."""
         rule = self.config.candidates
         if rule == "touch":
-            return touch
-        if rule == "all":
-            return np.ones_like(touch)
-        distance = self._agent(next_tensordict, K.ROD_DISTANCE)
-        if distance is None:
-            raise KeyError(f"candidates='near' needs {K.ROD_DISTANCE!r} of groups {self.groups} "
-                           "in the next TensorDict")
-        return _np(distance) <= self.config.cutoff_um
+            cand = np.asarray(touch, bool)
+        elif rule == "all":
+            cand = np.ones_like(touch, dtype=bool)
+        else:
+            distance = self._agent(next_tensordict, K.ROD_DISTANCE)
+            if distance is None:
+                raise KeyError(f"candidates='near' needs {K.ROD_DISTANCE!r} of groups "
+                               f"{self.groups} in the next TensorDict")
+            cand = _np(distance) <= self.config.cutoff_um
+        overridden = self._agent(next_tensordict, K.OVERRIDDEN)
+        return cand if overridden is None else cand & ~_np(overridden).astype(bool)
 
     def _stats_spec(self, observation_spec: Composite) -> Composite:
         batch = observation_spec.shape

@@ -466,3 +466,21 @@ def test_request_lays_worlds_out_env_by_env():
     assert passive.present.all() and passive.actions[1].tolist() == [0, 1, 1]
     with pytest.raises(ValueError, match="ascending"):
         dataclasses.replace(request, removed_env=np.array([1, 0, 0]))
+
+
+@pytest.mark.parametrize("rule", ["touch", "all", "near"])
+def test_overridden_robots_push_in_every_world_but_are_not_removed(rule):
+    robots = np.array([[[5.0, 0, 0], [3.0, 0, 0], [-4.0, 0, 0]]])
+    rods = np.array([[[0.0, 0, 1.0]]])
+    model = StubModel()
+    root, nxt = _td(robots, rods, [[1, 1, 2]], rod_distance=[[1.0, 1.0, 1.0]], model=model)
+    nxt[K.AGENTS, K.OVERRIDDEN] = torch.tensor([[False, True, False]])
+    out = CounterfactualCredit(model, candidates=rule)._step(root, nxt)
+    (call,) = model.calls
+    assert call["W"] == 1 + 2  # the virtual world and robots 0 and 2 removed, not robot 1
+    assert call["present"][:, 1].all()  # the overridden robot pushes in every world
+    assert out[K.CREDIT, "n_candidates"].item() == 2
+    # the others' credits are those of the same step without the override flag
+    root2, nxt2 = _td(robots, rods, [[1, 1, 2]], rod_distance=[[1.0, 1.0, 1.0]], model=StubModel())
+    ref = CounterfactualCredit(StubModel(), candidates=rule)._step(root2, nxt2)[K.AGENTS, K.REWARD]
+    torch.testing.assert_close(out[K.AGENTS, K.REWARD][0, [0, 2]], ref[0, [0, 2]])
