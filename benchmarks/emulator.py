@@ -2,11 +2,14 @@
 
     python benchmarks/emulator.py                       # speed + accuracy + credit (a few minutes)
     python benchmarks/emulator.py --actions 3 --episode 10
+    python benchmarks/emulator.py --skip-accuracy --baseline-camera f21bcc9   # old/new camera, alternating
     python benchmarks/emulator.py --zero-shot runs/rot_quick --episodes 10 --steps 100
 
-Speed: wall time of 10 s actions of 30 robots with 1024 x 1024 frames at 3.3 Hz through
-``make_rig_env`` (virtual clock), split into physics (spot response + ``physics.drive``), camera,
-tracking and control (spot update + send), and the real-time factor. Accuracy: median distance
+Speed: wall and CPU time of 10 s actions of 30 robots with 1024 x 1024 frames at 3.3 Hz through
+``make_rig_env`` (virtual clock: the loop's real path), split into physics (spot response +
+``physics.drive``), camera (and its noise thread), tracking (the env's ``Tracker``: a full search
+every ``search_every``-th frame) and control (spot update + send), the real-time factor, and the
+CPU time of each stage alone on one action's frames. Accuracy: median distance
 of every tracked robot (end frame of each action) to the emulator's true robot, and heading
 error. Credit: per-robot counterfactual credit (``CounterfactualCredit``, experiment preset as
 the model) from the tracked states versus from the emulator's true states at the same frames,
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import time
 
 import numpy as np
@@ -42,71 +46,157 @@ def step(env, td, actions):
     return out, out["next"]
 
 
-def speed(args) -> None:
+def _env(args, seed: int):
     emu_cfg = EmulatorConfig(shape_px=(args.px, args.px))
-    env = make_rig_env("rotation", n_agents=args.robots, seed=0, emulator=emu_cfg, max_steps=10_000)
-    rng = np.random.default_rng(0)
-    td = env.reset()
-    td = step(env, td, random_actions(args.robots, rng))[1]  # warm-up (numba compilation)
-    emu = env.backend.emulator
-    walls, cpus, track, control, frames = [], [], 0.0, 0.0, 0
-    emu.reset_timings()
-    for _ in range(args.actions):
+    return make_rig_env("rotation", n_agents=args.robots, seed=seed, emulator=emu_cfg, max_steps=10_000)
+
+
+def _baseline_camera(rev: str):
+    """The camera module as it was at git revision ``rev`` (rigs/camera.py loaded as a module)."""
+    import subprocess
+    import sys
+    import types
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    source = subprocess.run(["git", "show", f"{rev}:rigs/camera.py"], cwd=root, check=True,
+                            capture_output=True, text=True).stdout
+    module = types.ModuleType("swarm_rl.rigs._camera_baseline")
+    sys.modules[module.__name__] = module  # dataclasses look their module up
+    exec(compile(source, f"{rev}:rigs/camera.py", "exec"), module.__dict__)
+    return module
+
+
+class _Action:
+    """Wall and CPU time of the rig env's steps, split into the loop's stages (per action)."""
+
+    def __init__(self, env, rng, robots: int) -> None:
+        self.env, self.rng, self.robots = env, rng, robots
+        self.td = env.reset()
+        self.step()  # warm-up (numba compilation, the static scene)
+        self.walls, self.cpus, self.frames, self.track, self.control = [], [], 0.0, 0.0, 0.0
+        self.emu = env.backend.emulator
+        self.emu.reset_timings()
+        self.cam0 = self._camera_times()
+
+    def _camera_times(self):
+        t = getattr(self.emu.camera, "timings", None)
+        return (0.0, 0.0) if t is None else (t.wait_s, t.noise_cpu_s)
+
+    def step(self) -> None:
+        self.td = step(self.env, self.td, random_actions(self.robots, self.rng))[1]
+
+    def timed(self) -> None:
         t0, c0 = time.perf_counter(), time.process_time()
-        td = step(env, td, random_actions(args.robots, rng))[1]
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
-        n = float(td[RIG, "frames"])
-        frames += n
-        track += float(td[RIG, "tracking_latency_s"]) * n
-        control += float(td[RIG, "control_latency_s"]) * n
-    t = emu.timings
-    wall = float(np.mean(walls))
+        self.step()
+        self.walls.append(time.perf_counter() - t0)
+        self.cpus.append(time.process_time() - c0)
+        n = float(self.td[RIG, "frames"])
+        self.frames += n
+        self.track += float(self.td[RIG, "tracking_latency_s"]) * n
+        self.control += float(self.td[RIG, "control_latency_s"]) * n
+
+    def report(self, label: str) -> float:
+        k = len(self.walls)
+        per = lambda s: s / k  # noqa: E731  (per action)
+        t = self.emu.timings
+        wait, noise = (a - b for a, b in zip(self._camera_times(), self.cam0))
+        wall = float(np.mean(self.walls))
+        period = self.env.backend.control.action_period_s
+        print(f"  {label}: wall per action {wall:6.3f} s ({period / wall:5.1f}x real time; median "
+              f"{np.median(self.walls):.3f} s), CPU of the process {np.mean(self.cpus):.3f} s (all threads)")
+        print(f"    physics (response) {per(t.physics_s + t.response_s):6.3f} s   camera {per(t.camera_s):6.3f} s "
+              f"(waiting for noise {per(wait):.3f} s; noise thread CPU {per(noise):.3f} s beside the loop)")
+        rest = wall - per(t.physics_s + t.response_s + t.camera_s + self.track + self.control)
+        print(f"    tracking {per(self.track):6.3f} s   control (spots+send) {per(self.control):6.3f} s   "
+              f"rest (perception, scoring, TensorDicts) {rest:6.3f} s")
+        return wall
+
+
+def speed(args) -> None:
+    """Times ``make_rig_env`` steps: the loop's real path (``Tracker.detect`` with its
+    ``search_every``, the camera's patch rendering and noise thread). With ``--baseline-camera
+    REV`` a second env films with that revision's camera, and the two alternate action by action."""
+    env = _env(args, seed=0)
+    runs = [("this camera", _Action(env, np.random.default_rng(0), args.robots))]
+    if args.baseline_camera:
+        old = _env(args, seed=0)
+        emu = old.backend.emulator
+        cam = emu.camera
+        base = _baseline_camera(args.baseline_camera)
+        config = base.CameraConfig(**{f: getattr(cam.config, f) for f in base.CameraConfig.option_names()})
+        emu.camera = base.MicroscopeCamera(cam.calibration, cam.shape_px, config, seed=cam.seed)
+        runs.append((f"camera of {args.baseline_camera}", _Action(old, np.random.default_rng(0), args.robots)))
+    for _ in range(args.actions):  # alternate rounds: both see the same machine load
+        for _, run in runs:
+            run.timed()
+    emu = env.backend.emulator
     period = env.backend.control.action_period_s
-    per = lambda s: s / args.actions  # noqa: E731  (per action)
-    print(f"speed: {args.robots} robots, {args.px} x {args.px} frames every "
-          f"{emu.config.frame_period_s} s, {period:g} s actions ({frames / args.actions:.0f} frames), "
-          f"{args.actions} actions (median of wall {np.median(walls):.2f} s)")
-    print(f"  wall per action      {wall:7.3f} s  ({period / wall:5.1f}x real time); CPU time of the "
-          f"process {np.mean(cpus):.3f} s (all threads)")
-    print(f"  physics (response)   {per(t.physics_s + t.response_s):7.3f} s  "
-          f"({per(t.response_s):.3f} s spot response)")
-    print(f"  camera               {per(t.camera_s):7.3f} s")
-    print(f"  tracking             {per(track):7.3f} s")
-    print(f"  control (spots+send) {per(control):7.3f} s")
-    rest = wall - per(t.physics_s + t.response_s + t.camera_s + track + control)
-    print(f"  rest (perception, scoring, TensorDicts) {rest:7.3f} s")
-    cpu_split(env, frames / args.actions)
-    env.close()
+    print(f"speed: {args.robots} robots, {args.px} x {args.px} frames every {emu.config.frame_period_s} s, "
+          f"{period:g} s actions ({runs[0][1].frames / args.actions:.0f} frames), {args.actions} actions"
+          + (" each, alternating" if len(runs) > 1 else ""))
+    walls = [run.report(label) for label, run in runs]
+    if len(runs) > 1:
+        print(f"  ratio of wall per action, {runs[1][0]} / this camera: {walls[1] / walls[0]:.2f}")
+    cpu_split(env, runs[0][1], runs[1][1].env if len(runs) > 1 else None)
+    for _, run in runs:
+        run.env.close()
 
 
-def cpu_split(env, frames_per_action: float, repeats: int = 5) -> None:
-    """CPU time (this process, all threads) of each stage alone on the episode's last state,
-    scaled to one action: on a shared machine the wall-time split above is inflated by waiting."""
-    from swarm_rl.envs.physics import drive
-    from swarm_rl.rigs.tracking import detect
+def cpu_split(env, run: _Action, old_env=None, repeats: int = 3) -> None:
+    """CPU time (this process, all threads) of each stage alone, replaying one more action's
+    frames: on a shared machine the wall-time split above is inflated by waiting. Tracking: the
+    env's own ``Tracker`` (a full search every ``search_every``-th frame, fits in between) from
+    its state at the action's start; camera: the same scenes filmed again (its noise thread
+    included)."""
+    import copy
 
     emu = env.backend.emulator
-    st = emu.true_state()
-    cfg = emu.config
+    tracker0 = copy.deepcopy(env.tracker)
+    scenes, frames = [], []
+    render = emu.camera.render
+
+    def recording(*a, **kw):
+        scenes.append((a, kw))
+        frames.append(render(*a, **kw))
+        return frames[-1]
+
+    emu.camera.render = recording
+    try:
+        run.step()
+    finally:
+        del emu.camera.render
+    stamps = [0.3 * (k + 1) for k in range(len(frames))]
 
     def cpu(fn) -> float:
-        c0 = time.process_time()
+        best = math.inf
         for _ in range(repeats):
-            out = fn()
-        return (time.process_time() - c0) / repeats, out
+            c0 = time.process_time()
+            fn()
+            best = min(best, time.process_time() - c0)
+        return best
 
-    zeros = np.zeros((1, len(st.robots_um)))
-    physics, _ = cpu(lambda: drive(st.robots_um[None], st.rods_um[None], zeros + 1.0, zeros, cfg.physics,
-                                   n_substeps=cfg.substeps_per_frame, rng=np.random.default_rng(0)))
-    camera, frame = cpu(lambda: emu.camera.render(st.robots_um[st.present], st.rods_um))
-    tracking, _ = cpu(lambda: detect(frame, emu.calibration, env.tracker.config))
-    total = (physics + camera + tracking) * frames_per_action
-    print(f"  CPU per action, each stage alone ({frames_per_action:.0f} frames): physics "
-          f"{physics * frames_per_action:.3f} s, camera {camera * frames_per_action:.3f} s, tracking "
-          f"(a full search every frame) "
-          f"{tracking * frames_per_action:.3f} s; sum {total:.3f} s = "
-          f"{env.backend.control.action_period_s / total:.1f}x real time")
+    def track():
+        tracker = copy.deepcopy(tracker0)
+        tracker._t_s = None
+        for frame, t_s in zip(frames, stamps):
+            tracker.update(frame, t_s)
+
+    def film(camera):
+        for a, kw in scenes:
+            camera.render(*a, **kw)
+
+    tracking = cpu(track)
+    camera = cpu(lambda: film(emu.camera))
+    physics = (emu.timings.physics_s + emu.timings.response_s) / max(len(run.walls), 1)
+    total = tracking + camera + physics
+    print(f"  CPU per action, each stage alone ({len(frames)} frames): camera {camera:.3f} s (noise "
+          f"thread included), tracking {tracking:.3f} s (the loop's Tracker, search_every="
+          f"{env.tracker.search_every}), physics {physics:.3f} s (wall in the loop); sum {total:.3f} s "
+          f"= {env.backend.control.action_period_s / total:.1f}x real time")
+    if old_env is not None:
+        old = old_env.backend.emulator.camera
+        print(f"  camera alone, same scenes: baseline {cpu(lambda: film(old)):.3f} s CPU per action")
 
 
 def _match(tracked_xy, true_xy):
@@ -217,6 +307,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--baseline-camera", default=None, metavar="REV",
+                   help="also time the loop with rigs/camera.py of this git revision, alternating")
     p.add_argument("--skip-speed", action="store_true")
     p.add_argument("--skip-accuracy", action="store_true")
     args = p.parse_args()

@@ -9,6 +9,10 @@ Tests film known states with it and the emulator films its physics with it.
 from __future__ import annotations
 
 import math
+import os
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 from typing import Literal, get_args
 
@@ -17,7 +21,7 @@ import numpy as np
 
 from swarm_rl.rigs.calibration import Calibration
 
-__all__ = ["CameraConfig", "MicroscopeCamera"]
+__all__ = ["CameraConfig", "CameraTimings", "MicroscopeCamera"]
 
 Dtype = Literal["uint8", "uint16"]
 
@@ -129,6 +133,14 @@ def _state(name: str, value, last: int) -> np.ndarray:
     return arr
 
 
+class _Static:
+    """What does not move, exposed once: the transmission ``t`` (H, W) of dust and obstacles, the
+    noise-free counts ``counts`` of the blurred scene and their noise level ``sigma`` (float32)."""
+
+    def __init__(self, key: np.ndarray, t: np.ndarray, counts: np.ndarray, sigma: np.ndarray) -> None:
+        self.key, self.t, self.counts, self.sigma = key, t, counts, sigma
+
+
 class MicroscopeCamera:
     """A deterministic synthetic bright-field camera.
 
@@ -138,10 +150,15 @@ class MicroscopeCamera:
         config: appearance, optics and noise (:class:`CameraConfig`).
         seed: seeds the per-robot appearance, the dust and the noise; the k-th call of
             :meth:`render` with the same inputs gives the same frame for the same seed.
-    """
 
-    _POOL_FRAMES = 4  # noise pool size, in frames
-    _REFRESH = 32  # one 1/_REFRESH of the pool is redrawn per frame
+    The static scene (illumination, vignetting, dust, obstacles) is exposed once; a frame then
+    draws, blurs and exposes only the patches around what moves (robots, halos, rods), which
+    the defocus blur's linearity makes exact: blur(T_s e^{-od}) = blur(T_s) + blur(T_s (e^{-od} - 1)),
+    the second term zero beyond the blur's reach of the moving objects. The next frame's noise
+    (i.i.d. normals per pixel and frame, drawn from the seed and the frame's index) and the static
+    scene's noisy exposure are computed in a worker thread while the caller tracks this frame.
+    One camera is for one thread.
+    """
 
     def __init__(self, calibration: Calibration, shape_px=(1024, 1024), config: CameraConfig | None = None,
                  seed: int = 0):
@@ -157,24 +174,28 @@ class MicroscopeCamera:
         self.config = config
         self.shape_px = (int(shape_px[0]), int(shape_px[1]))
         self.seed = int(seed)
-        self._rng = np.random.default_rng([self.seed, 0])
-        h, w = self.shape_px
         s = calibration.um_per_px
         self._r_px = 0.5 * config.robot_diameter_um / s
         self._pad = int(math.ceil(self._r_px * (1 + 4 * config.size_jitter) + 2))
         self._offsets = np.arange(-self._pad, self._pad + 1, dtype=np.float32)
         self._appearance = np.zeros((0, 3))  # per robot index: size factor, cap and body factors
         self._full = 255.0 if config.dtype == "uint8" else 65535.0
+        self._cv_dtype = cv2.CV_8U if config.dtype == "uint8" else cv2.CV_16U
         self._gain = config.background_level * self._full / config.background_e  # counts per e-
         self._signal_counts = (config.background_e * self._gain * self._illumination()).astype(np.float32)
-        self._read_var = np.full(self.shape_px, (self._gain * config.read_noise_e) ** 2, np.float32)
-        self._static_od = self._dust() if config.dust else None
+        self._read_var = np.float32((self._gain * config.read_noise_e) ** 2)
+        self._dust_od = self._dust() if config.dust else None
         sigma = config.defocus_sigma_um / s
         self._ksize = 2 * int(math.ceil(2.5 * sigma)) + 1 if sigma > 0 else 0
         self._sigma_px = sigma
-        n = h * w
-        self._pool = self._rng.standard_normal(self._POOL_FRAMES * n, dtype=np.float32)
-        self._refresh_at = 0
+        self._reach = self._ksize // 2  # px a blurred object spreads beyond its patch
+        self._od = np.zeros(self.shape_px, np.float32)  # moving objects' od; zero between frames
+        self._static: _Static | None = None
+        self._frames = 0  # frames rendered
+        self._normals = np.empty(self.shape_px, np.float32)  # the next frame's noise (worker's)
+        self._scaled = np.empty(self.shape_px, np.float32)  # worker's scratch
+        self._pending = None  # (frame index, pid, static, future) of the next frame's noise
+        self.timings = CameraTimings()
 
     # ------------------------------------------------------------------ public
     def render(self, robots_um, rods_um=None, obstacles_um=None, driven=None) -> np.ndarray:
@@ -187,8 +208,61 @@ class MicroscopeCamera:
             driven: (N,) bool, robots the laser drives now (drawn with a demixing halo when
                 ``halo_contrast`` > 0), or None.
 
-        Returns (H, W) uint8 or uint16 frame.
+        Returns (H, W) uint8 or uint16 frame (a new array).
         """
+        robots, rods, obstacles, driven = self._inputs(robots_um, rods_um, obstacles_um, driven)
+        t0 = time.perf_counter()
+        static = self._static_for(obstacles)
+        normals, frame = self._noise(static)
+        for (y0, y1, x0, x1), counts in self._moving_counts(static, robots, rods, driven):
+            frame[y0:y1, x0:x1] = self._exposed(counts, normals[y0:y1, x0:x1])
+        self._frames += 1
+        self._prefetch(static)
+        self.timings.render_s += time.perf_counter() - t0
+        self.timings.frames += 1
+        return frame
+
+    def robot_radii_px(self, n: int) -> np.ndarray:
+        """(n,) radii in px of robots 0..n-1 (their fixed size jitter)."""
+        return self._r_px * self._robot_appearance(n)[:, 0]
+
+    def reference_counts(self, robots_um, rods_um=None, obstacles_um=None, driven=None) -> np.ndarray:
+        """(H, W) float32 noise-free mean counts of a frame, the whole frame drawn, blurred and
+        lit at once (the straightforward model the fast :meth:`render` is tested against)."""
+        robots, rods, obstacles, driven = self._inputs(robots_um, rods_um, obstacles_um, driven)
+        od = self._static_od(obstacles)
+        self._draw_moving(od, robots, rods, driven)
+        t = cv2.exp(-od)
+        if self._ksize:
+            t = cv2.GaussianBlur(t, (self._ksize, self._ksize), self._sigma_px)
+        return cv2.multiply(t, self._signal_counts)
+
+    def counts(self, robots_um, rods_um=None, obstacles_um=None, driven=None) -> np.ndarray:
+        """(H, W) float32 noise-free mean counts as :meth:`render` computes them (static scene
+        plus the moving objects' patches); consumes no noise."""
+        robots, rods, obstacles, driven = self._inputs(robots_um, rods_um, obstacles_um, driven)
+        static = self._static_for(obstacles)
+        out = static.counts.copy()
+        for (y0, y1, x0, x1), c in self._moving_counts(static, robots, rods, driven):
+            out[y0:y1, x0:x1] = c
+        return out
+
+    def normals(self, k: int) -> np.ndarray:
+        """(H, W) float32 standard normal noise of the k-th frame (a copy; what :meth:`render`
+        adds, scaled by each pixel's shot and read noise)."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"k must be a frame index >= 0, got {k!r}")
+        out = np.empty(self.shape_px, np.float32)
+        _draw_normals(self._noise_seed(int(k)), out)
+        return out
+
+    def expose(self, counts: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """(H, W) frame of the camera's dtype from mean counts and standard normals (both (H, W)
+        float32): shot and read noise, rounding, saturation."""
+        return self._exposed(counts, normals)
+
+    # ------------------------------------------------------------------ inputs
+    def _inputs(self, robots_um, rods_um, obstacles_um, driven):
         robots = _state("robots_um", robots_um, 3)
         rods = _state("rods_um", rods_um, 3)
         obstacles = _state("obstacles_um", obstacles_um, 2)
@@ -197,22 +271,59 @@ class MicroscopeCamera:
             if driven.shape != (len(robots),) or driven.dtype != bool:
                 raise ValueError(f"driven must be a bool array of shape ({len(robots)},), "
                                  f"got {driven.dtype} {driven.shape}")
-        od = np.zeros(self.shape_px, np.float32)
-        if self._static_od is not None:
-            od += self._static_od
-        for rod in rods:
-            self._add_rod(od, rod)
+        return robots, rods, obstacles, driven
+
+    # ------------------------------------------------------------------ static scene
+    def _static_od(self, obstacles: np.ndarray) -> np.ndarray:
+        od = np.zeros(self.shape_px, np.float32) if self._dust_od is None else self._dust_od.copy()
         if len(obstacles):
             self._add_obstacles(od, obstacles)
-        if len(robots):
-            self._add_robots(od, robots)
-            if driven is not None and self.config.halo_contrast > 0 and driven.any():
-                self._add_halos(od, robots[driven])
-        return self._expose(od)
+        return od
 
-    def robot_radii_px(self, n: int) -> np.ndarray:
-        """(n,) radii in px of robots 0..n-1 (their fixed size jitter)."""
-        return self._r_px * self._robot_appearance(n)[:, 0]
+    def _static_for(self, obstacles: np.ndarray) -> _Static:
+        """The exposed static scene for these obstacles (cached while they stay the same)."""
+        if self._static is not None and np.array_equal(self._static.key, obstacles):
+            return self._static
+        t = cv2.exp(-self._static_od(obstacles))
+        blurred = cv2.GaussianBlur(t, (self._ksize, self._ksize), self._sigma_px) if self._ksize else t
+        counts = cv2.multiply(blurred, self._signal_counts)
+        self._static = _Static(obstacles.copy(), t, counts, self._sigma(counts))
+        return self._static
+
+    # ------------------------------------------------------------------ moving objects
+    def _draw_moving(self, od: np.ndarray, robots, rods, driven) -> list:
+        """Add the rods, robots and halos to ``od``; returns their patches [(x0, y0, x1, y1)]
+        (clipped to the frame, maybe empty)."""
+        boxes = [self._add_rod(od, rod) for rod in rods]
+        if len(robots):
+            boxes += self._add_robots(od, robots)
+            if driven is not None and self.config.halo_contrast > 0 and driven.any():
+                boxes += self._add_halos(od, robots[driven])
+        return boxes
+
+    def _moving_counts(self, static: _Static, robots, rods, driven):
+        """Yield ((y0, y1, x0, x1), counts (y1-y0, x1-x0) float32) for disjoint boxes that hold
+        every pixel the moving objects change; the rest of the frame is ``static.counts``."""
+        h, w = self.shape_px
+        boxes = self._draw_moving(self._od, robots, rods, driven)
+        r = self._reach
+        try:
+            for x0, y0, x1, y1 in _merge_boxes(boxes, r, w, h):
+                # input: the box and the blur's reach around it (zero change beyond the objects)
+                ix0, iy0, ix1, iy1 = max(x0 - r, 0), max(y0 - r, 0), min(x1 + r, w), min(y1 + r, h)
+                od = self._od[iy0:iy1, ix0:ix1]
+                delta = cv2.exp(-od)
+                delta -= np.float32(1.0)
+                delta *= static.t[iy0:iy1, ix0:ix1]
+                if self._ksize:  # reflected at the frame's edges like the full frame's blur
+                    delta = cv2.GaussianBlur(delta, (self._ksize, self._ksize), self._sigma_px)
+                delta = delta[y0 - iy0:y1 - iy0, x0 - ix0:x1 - ix0]
+                delta *= self._signal_counts[y0:y1, x0:x1]
+                delta += static.counts[y0:y1, x0:x1]
+                yield (y0, y1, x0, x1), delta
+        finally:
+            for x0, y0, x1, y1 in boxes:
+                self._od[y0:y1, x0:x1] = 0.0
 
     # ------------------------------------------------------------------ drawing
     def _robot_appearance(self, n: int) -> np.ndarray:
@@ -234,7 +345,7 @@ class MicroscopeCamera:
         dy = self._offsets[None, :, None] + self._pad - frac[:, 1, None, None]
         return origin, dx, dy
 
-    def _add_robots(self, od: np.ndarray, robots: np.ndarray) -> None:
+    def _add_robots(self, od: np.ndarray, robots: np.ndarray) -> list:
         cfg = self.config
         n = len(robots)
         look = self._robot_appearance(n)
@@ -254,7 +365,7 @@ class MicroscopeCamera:
         cap_od = (-math.log(cfg.cap_transmission) * look[:, 1]).astype(np.float32)[:, None, None]
         rim = np.exp(-0.5 * ((d - (r - 0.9)) / 0.6) ** 2) * np.float32(-math.log(cfg.rim_transmission))
         sprite = inside * (body_od * (1.0 - w_cap) + cap_od * w_cap + rim)
-        _blit(od, sprite, origin)
+        return _blit(od, sprite, origin)
 
     def _add_obstacles(self, od: np.ndarray, obstacles: np.ndarray) -> None:
         r = 0.5 * self.config.obstacle_diameter_um / self.calibration.um_per_px
@@ -270,7 +381,7 @@ class MicroscopeCamera:
         _blit(acc, cover, origin, combine=np.maximum)  # overlapping wall beads: one dark wall
         od += acc * np.float32(-math.log(self.config.obstacle_transmission))
 
-    def _add_halos(self, od: np.ndarray, robots: np.ndarray) -> None:
+    def _add_halos(self, od: np.ndarray, robots: np.ndarray) -> list:
         cfg = self.config
         s = self.calibration.um_per_px
         rh, wh = cfg.halo_radius_um / s, cfg.halo_width_um / s
@@ -282,9 +393,9 @@ class MicroscopeCamera:
         dx = off[None, None, :] - frac[:, 0, None, None]
         dy = off[None, :, None] - frac[:, 1, None, None]
         ring = np.exp(-0.5 * ((np.sqrt(dx * dx + dy * dy) - rh) / wh) ** 2)
-        _blit(od, (-math.log1p(cfg.halo_contrast) * ring).astype(np.float32), origin)
+        return _blit(od, (-math.log1p(cfg.halo_contrast) * ring).astype(np.float32), origin)
 
-    def _add_rod(self, od: np.ndarray, rod: np.ndarray) -> None:
+    def _add_rod(self, od: np.ndarray, rod: np.ndarray) -> tuple[int, int, int, int]:
         cfg = self.config
         s = self.calibration.um_per_px
         a, b = 0.5 * cfg.rod_length_um / s, 0.5 * cfg.rod_width_um / s
@@ -295,7 +406,7 @@ class MicroscopeCamera:
         x0, x1 = max(int(c[0] - ext), 0), min(int(c[0] + ext) + 2, w)
         y0, y1 = max(int(c[1] - ext), 0), min(int(c[1] + ext) + 2, h)
         if x0 >= x1 or y0 >= y1:
-            return
+            return (0, 0, 0, 0)
         xs = np.arange(x0, x1, dtype=np.float32) - np.float32(c[0])
         ys = np.arange(y0, y1, dtype=np.float32) - np.float32(c[1])
         cp, sp = np.float32(math.cos(phi)), np.float32(math.sin(phi))
@@ -306,6 +417,7 @@ class MicroscopeCamera:
         inside = np.clip((1.0 - rho) * b + 0.5, 0.0, 1.0)
         thick = np.sqrt(np.clip(1.0 - rho * rho, 0.0, 1.0))
         od[y0:y1, x0:x1] += np.float32(-math.log(cfg.rod_transmission)) * inside * (0.5 + 0.5 * thick)
+        return (x0, y0, x1, y1)
 
     # ------------------------------------------------------------------ optics and sensor
     def _illumination(self) -> np.ndarray:
@@ -335,36 +447,118 @@ class MicroscopeCamera:
             od[y0:y1, x0:x1] += (amp * np.exp(-0.5 * d2 * d2)).astype(np.float32)
         return od
 
-    def _noise(self) -> np.ndarray:
-        """(H, W) standard normal noise: a window at a random offset into a pool of i.i.d. draws
-        (four frames' worth), 1/32 of which is redrawn every frame. Pixels within a frame are
-        independent; drawing a whole frame's normals each time would cost more than the rest
-        of the rendering."""
-        n = self.shape_px[0] * self.shape_px[1]
-        chunk = len(self._pool) // self._REFRESH
-        a = self._refresh_at * chunk
-        self._pool[a:a + chunk] = self._rng.standard_normal(chunk, dtype=np.float32)
-        self._refresh_at = (self._refresh_at + 1) % self._REFRESH
-        start = int(self._rng.integers(0, len(self._pool) - n + 1))
-        return self._pool[start:start + n].reshape(self.shape_px)
+    def _sigma(self, counts: np.ndarray) -> np.ndarray:
+        """Shot + read noise in counts: sqrt(gain * counts + (gain * read)^2)."""
+        var = counts * np.float32(self._gain)
+        var += self._read_var
+        return cv2.sqrt(var)
 
-    def _expose(self, od: np.ndarray) -> np.ndarray:
-        np.negative(od, out=od)
-        t = cv2.exp(od)
-        if self._ksize:
-            t = cv2.GaussianBlur(t, (self._ksize, self._ksize), self._sigma_px)
-        counts = cv2.multiply(t, self._signal_counts)  # mean counts
-        # shot + read noise in counts: var = gain * counts + (gain * read)^2
-        sigma = cv2.sqrt(cv2.scaleAdd(counts, np.float32(self._gain), self._read_var))
-        counts = cv2.scaleAdd(cv2.multiply(sigma, self._noise()), 1.0, counts)
-        if self.config.dtype == "uint8":
-            return cv2.convertScaleAbs(cv2.max(counts, 0.0))  # rounds, saturates at 255
-        np.clip(counts + 0.5, 0.0, self._full, out=counts)
-        return counts.astype(np.uint16)
+    def _exposed(self, counts: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        noise = cv2.multiply(self._sigma(counts), normals)
+        return cv2.add(counts, noise, dtype=self._cv_dtype)  # rounds; saturates at 0 and full scale
+
+    # ------------------------------------------------------------------ noise
+    def _noise_seed(self, k: int) -> int:
+        """The 31-bit seed of frame k's normals, from the camera's seed and k."""
+        return int(np.random.SeedSequence([self.seed, 3, k]).generate_state(1)[0] >> 1)
+
+    def _noise(self, static: _Static) -> tuple[np.ndarray, np.ndarray]:
+        """This frame's normals (H, W) and the static scene exposed with them (a new frame)."""
+        pending, self._pending = self._pending, None
+        ok = (pending is not None and pending[0] == self._frames and pending[1] == os.getpid())
+        if not ok:  # first frame, or forked since the request: draw it now
+            pending = (self._frames, os.getpid(), static, self._request(static))
+        t0 = time.perf_counter()
+        frame, cpu_s = pending[3].result()
+        self.timings.wait_s += time.perf_counter() - t0
+        self.timings.noise_cpu_s += cpu_s
+        if pending[2] is not static:  # the obstacles changed since the request
+            frame = self._exposed(static.counts, self._normals)
+        return self._normals, frame
+
+    def _request(self, static: _Static):
+        return _worker().submit(_noise_job, self._noise_seed(self._frames), self._normals, self._scaled,
+                                static.counts, static.sigma, self._cv_dtype)
+
+    def _prefetch(self, static: _Static) -> None:
+        self._pending = (self._frames, os.getpid(), static, self._request(static))
 
 
-def _blit(target: np.ndarray, sprites: np.ndarray, origin: np.ndarray, combine=None) -> None:
-    """Add (or combine) sprites (n, P, P) into target at integer origins (n, 2) x, y; clipped."""
+@dataclass
+class CameraTimings:
+    """Time spent by :meth:`MicroscopeCamera.render` since the camera was built, s: ``render_s``
+    wall time in the calls (``wait_s`` of it waiting for the noise), ``noise_cpu_s`` CPU time of
+    the noise worker (overlapped with the caller's work between frames), ``frames`` rendered."""
+
+    render_s: float = 0.0
+    wait_s: float = 0.0
+    noise_cpu_s: float = 0.0
+    frames: int = 0
+
+
+_WORKER_LOCK = threading.Lock()
+_WORKER: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _worker() -> ThreadPoolExecutor:
+    """This process's noise thread (a fork gets its own)."""
+    global _WORKER
+    with _WORKER_LOCK:
+        if _WORKER is None or _WORKER[0] != os.getpid():
+            _WORKER = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="camera-noise"))
+        return _WORKER[1]
+
+
+def _draw_normals(seed: int, out: np.ndarray) -> None:
+    """Fill ``out`` (float32) with standard normals from ``seed``: OpenCV's generator (a few
+    times faster than numpy's), this thread's, reseeded for each frame so that no draw depends
+    on another."""
+    cv2.setRNGSeed(seed)
+    cv2.randn(out, 0.0, 1.0)
+
+
+def _noise_job(seed: int, normals: np.ndarray, scaled: np.ndarray, counts: np.ndarray,
+               sigma: np.ndarray, cv_dtype: int) -> tuple[np.ndarray, float]:
+    """In the worker: draw a frame's normals into ``normals`` and expose the static scene with
+    them; returns (the frame, CPU s). cv2 releases the GIL, so this runs beside the caller."""
+    t0 = time.thread_time()
+    _draw_normals(seed, normals)
+    cv2.multiply(sigma, normals, dst=scaled)
+    frame = cv2.add(counts, scaled, dtype=cv_dtype)
+    return frame, time.thread_time() - t0
+
+
+def _merge_boxes(boxes: list, reach: int, w: int, h: int) -> list:
+    """Boxes (x0, y0, x1, y1) grown by ``reach`` px (clipped to the W x H frame), overlapping
+    ones merged into their bounding box until none overlap; empty boxes dropped."""
+    grown = [(max(x0 - reach, 0), max(y0 - reach, 0), min(x1 + reach, w), min(y1 + reach, h))
+             for x0, y0, x1, y1 in boxes if x0 < x1 and y0 < y1]
+    if len(grown) < 2:
+        return grown
+    b = np.array(grown, np.int64)
+    while True:
+        over = ((b[:, None, 0] < b[None, :, 2]) & (b[None, :, 0] < b[:, None, 2])
+                & (b[:, None, 1] < b[None, :, 3]) & (b[None, :, 1] < b[:, None, 3]))
+        if over.sum() == len(b):  # only each box with itself
+            return [tuple(map(int, row)) for row in b]
+        label = np.arange(len(b))
+        while True:  # connected components: each box takes the smallest label it overlaps
+            new = np.where(over, label[None, :], len(b)).min(1)
+            if np.array_equal(new, label):
+                break
+            label = new
+        _, group = np.unique(label, return_inverse=True)
+        merged = np.empty((group.max() + 1, 4), np.int64)
+        for k, fn in enumerate((np.minimum, np.minimum, np.maximum, np.maximum)):
+            init = np.iinfo(np.int64).max if k < 2 else np.iinfo(np.int64).min
+            merged[:, k] = init
+            fn.at(merged[:, k], group, b[:, k])
+        b = merged
+
+
+def _blit(target: np.ndarray, sprites: np.ndarray, origin: np.ndarray, combine=None) -> list:
+    """Add (or combine) sprites (n, P, P) into target at integer origins (n, 2) x, y; clipped.
+    Returns the boxes written, [(x0, y0, x1, y1)]."""
     h, w = target.shape
     p = sprites.shape[-1]
     x0, y0 = origin[:, 0], origin[:, 1]
@@ -378,3 +572,4 @@ def _blit(target: np.ndarray, sprites: np.ndarray, origin: np.ndarray, combine=N
             target[b:d, a:c] += sprites[k, sb:sd, sa:sc]
         else:
             combine(target[b:d, a:c], sprites[k, sb:sd, sa:sc], out=target[b:d, a:c])
+    return [(a, b, c, d) for a, b, c, d, *_ in rows]

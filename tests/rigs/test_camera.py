@@ -1,5 +1,7 @@
 """The synthetic microscope: deterministic, the appearance the tracker relies on, fast inputs checks."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -67,3 +69,68 @@ def test_bad_inputs():
         CameraConfig(dtype="float32")
     with pytest.raises(TypeError):
         CameraConfig(colour=True)
+
+
+# ---------------------------------------------------------------------------------- fast path
+EMU_CAL = Calibration(0.6, offset_um=(-76.5, 76.5))  # 256 px across 153 um, y down
+SCENE = dict(
+    robots=np.array([[0.0, 0.0, 0.5], [3.0, 4.0, 2.0], [-76.0, 10.0, 1.0],  # overlapping; at the left edge
+                     [78.0, 78.0, -1.0], [40.0, -80.0, 0.2], [20.0, 30.0, 3.0]]),  # off the corner; half out
+    rods=np.array([[10.0, 5.0, 0.3], [70.0, -70.0, 1.2]]),  # one across a robot, one through the corner
+    obstacles=np.array([[30.0, -20.0], [31.5, -20.0], [-40.0, 40.0]]),
+    driven=np.array([True, False, True, False, True, True]),
+)
+
+
+@pytest.mark.parametrize("config", [CameraConfig(), CameraConfig(halo_contrast=0.3, dust=12),
+                                    CameraConfig(defocus_sigma_um=0.0, dtype="uint16"),
+                                    CameraConfig(defocus_sigma_um=2.0)])
+def test_patch_rendering_equals_the_whole_frame_model(config):
+    cam = MicroscopeCamera(EMU_CAL, (256, 256), config, seed=1)
+    s = SCENE
+    fast = cam.counts(s["robots"], s["rods"], s["obstacles"], s["driven"])
+    ref = cam.reference_counts(s["robots"], s["rods"], s["obstacles"], s["driven"])
+    # float32 sums of a few terms of ~full-scale counts: relative rounding ~1e-7 per operation
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=2e-6 * cam._full)
+    assert np.abs(ref - cam.counts(np.zeros((0, 3)), obstacles_um=s["obstacles"])).max() > 10  # things drawn
+    frames = [cam.render(s["robots"], s["rods"], s["obstacles"], s["driven"]) for _ in range(2)]
+    for k, frame in enumerate(frames):
+        same_noise = cam.expose(ref, cam.normals(k))
+        differ = frame != same_noise
+        # a pixel differs only where the count sits within float rounding of a half level
+        assert differ.mean() <= 1e-3 and np.abs(frame.astype(int) - same_noise)[differ].max(initial=0) <= 1
+
+
+def test_noise_is_fresh_every_frame_with_the_shot_and_read_noise_statistics():
+    cfg = CameraConfig(dtype="uint16", gradient=0.0, vignetting=0.0)  # uint16: rounding negligible
+    cam = MicroscopeCamera(EMU_CAL, (256, 256), cfg, seed=2)
+    frames = np.stack([cam.render(np.zeros((0, 3))).astype(np.float64) for _ in range(4)])
+    mean = cam.counts(np.zeros((0, 3)))[0, 0]
+    sigma = math.sqrt(cam._gain * mean + float(cam._read_var))
+    noise = (frames - mean) / sigma
+    n = noise[0].size
+    for k in range(4):  # 65k pixels: mean within 5 standard errors, std within 2%
+        assert abs(noise[k].mean()) < 5 / math.sqrt(n) and abs(noise[k].std() - 1) < 0.02
+    for a in range(4):  # independent across frames (and not shifted copies of each other)
+        for b in range(a + 1, 4):
+            assert abs(np.corrcoef(noise[a].ravel(), noise[b].ravel())[0, 1]) < 5 / math.sqrt(n)
+            shifted = np.corrcoef(noise[a, :, 1:].ravel(), noise[b, :, :-1].ravel())[0, 1]
+            assert abs(shifted) < 5 / math.sqrt(n)
+    # neighbouring pixels independent within a frame
+    assert abs(np.corrcoef(noise[0, :, 1:].ravel(), noise[0, :, :-1].ravel())[0, 1]) < 5 / math.sqrt(n)
+
+
+def test_frames_depend_on_the_seed_and_index_only(monkeypatch):
+    s = SCENE
+    a = MicroscopeCamera(EMU_CAL, (128, 128), seed=7)
+    first = [a.render(s["robots"], s["rods"]) for _ in range(3)]
+    b = MicroscopeCamera(EMU_CAL, (128, 128), seed=7)
+    b.render(s["robots"], s["rods"], s["obstacles"])  # other obstacles for frame 0 (static redone)
+    b.counts(s["robots"])  # consumes no noise
+    import swarm_rl.rigs.camera as camera_module
+
+    monkeypatch.setattr(camera_module.os, "getpid", lambda: -1)  # as in a forked child: redrawn
+    assert np.array_equal(b.render(s["robots"], s["rods"]), first[1])
+    assert np.array_equal(b.render(s["robots"], s["rods"]), first[2])
+    assert np.array_equal(a.normals(1), b.normals(1)) and not np.array_equal(a.normals(1), a.normals(2))
+    assert a.timings.frames == 3 and a.timings.render_s > 0 and a.timings.noise_cpu_s > 0
