@@ -122,7 +122,9 @@ class ActionLoop:
     Per-robot flags for the current action, (N,) bool: ``stopped`` (the stop rule switched it to
     stationary), ``overridden`` (the boundary override drove it at some frame: mask it out of
     training and credit), ``intruder`` (a particle that entered from outside; also overridden),
-    ``lost`` (track lost at some frame), ``found`` (appeared after the action began).
+    ``lost`` (track lost at some frame: no spots while lost; re-found in its slot it goes on with
+    its action, the stop rule still measured from its pose at the action's start), ``found``
+    (appeared after the action began, or its slot went to a new robot: stationary).
     ``applied`` (N,) int: the action driven at the last frame (``NO_SPOTS`` = -1 for none).
     """
 
@@ -171,11 +173,19 @@ class ActionLoop:
         self.t_begin_s = float(t_s)
         return self._pattern(poses, valid)
 
-    def update(self, poses_um, present, t_s: float) -> SpotPattern:
-        """The pattern for a frame at time ``t_s`` (not earlier than the last one)."""
+    def update(self, poses_um, present, t_s: float, new=None) -> SpotPattern:
+        """The pattern for a frame at time ``t_s`` (not earlier than the last one). ``new`` (N,)
+        bool or None: slots the tracker gave to a new robot at this frame (its former robot is
+        gone: the newcomer did not get the action); None: a slot keeps its robot."""
         if self.t_begin_s is None:
             raise RuntimeError("ActionLoop.update before begin_action")
+        if new is not None:
+            new = np.asarray(new)
+            if new.shape != (self.n,) or new.dtype != np.bool_:
+                raise ValueError(f"new must be a ({self.n},) bool mask or None, got {new.dtype} {new.shape}")
         poses, valid = self._frame(poses_um, present, t_s, first=False)
+        if new is not None:
+            self.active &= ~new
         self.lost |= self.active & ~valid
         self.found |= valid & ~self.active
         self._stop_rule(poses, valid)
@@ -246,8 +256,8 @@ class ActionLoop:
         Overridden robots stay steered for the rest of the action (the simulator overrides a
         whole action), towards the field's centre, intruders away from it."""
         cfg = self.config
-        own = self.active & ~self.lost & ~self.stopped
-        applied = np.where(own, self.actions, STATIONARY)  # found mid-action: stationary
+        own = self.active & ~self.stopped  # re-found robots go on; found mid-action: stationary
+        applied = np.where(own, self.actions, STATIONARY)
         _, edge = self._override(poses, applied)
         self.overridden |= valid & ((edge & cfg.override) | self.intruder)
         if self.overridden.any():
@@ -262,14 +272,15 @@ class ActionLoop:
 # ---------------------------------------------------------------------------------- one action
 def run_action(loop: ActionLoop, lock, frames: Iterable, actions) -> int:
     """Run one action period: ``frames`` yields (t_s, poses_um (N, 3), present (N,)) tracking
-    frames on the interlock's clock; each frame's pattern goes out through ``lock`` (an active
-    ``rigs.safety.Interlock``). Stops at the first frame at or after the period's end (that
+    frames on the interlock's clock, or (t_s, poses_um, present, new (N,) bool) with the slots
+    that took a new robot at that frame (see :meth:`ActionLoop.update`); each frame's pattern
+    goes out through ``lock`` (an active ``rigs.safety.Interlock``). Stops at the first frame at or after the period's end (that
     frame's pattern is not sent: the next action's first frame replaces it), so an action lasts
     whole frames (10 s at 0.3 s frames: 10.2 s). Returns the number of frames used. Any error
     propagates; the interlock switches the laser off."""
     source = iter(frames)
     try:
-        t_s, poses_um, present = next(source)
+        t_s, poses_um, present, *_ = next(source)  # a new robot at the first frame gets the action
     except StopIteration:
         raise RuntimeError("the frame source gave no frame for the action") from None
     lock.frame(t_s)
@@ -278,7 +289,7 @@ def run_action(loop: ActionLoop, lock, frames: Iterable, actions) -> int:
     count = 1
     while True:
         try:
-            t_s, poses_um, present = next(source)
+            t_s, poses_um, present, *new = next(source)
         except StopIteration:
             raise RuntimeError(f"the frame source ended {t_s - loop.t_begin_s:.3f} s into a "
                                f"{loop.config.action_period_s} s action") from None
@@ -286,6 +297,6 @@ def run_action(loop: ActionLoop, lock, frames: Iterable, actions) -> int:
         lock.heartbeat()
         count += 1
         if loop.done(t_s):
-            loop.update(poses_um, present, t_s)  # final flags and poses of the action
+            loop.update(poses_um, present, t_s, *new)  # final flags and poses of the action
             return count
-        lock.send(loop.update(poses_um, present, t_s))
+        lock.send(loop.update(poses_um, present, t_s, *new))

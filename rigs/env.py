@@ -122,14 +122,18 @@ class RigEnv(EnvBase):
     ``("rig", ...)`` metrics (``RIG_METRICS``) when ``metrics`` is True.
 
     N = ``n_agents`` robot slots of the tracker. Per step and slot, ``("agents", "present")``
-    is True for a robot tracked at the end frame that the policy drove through the whole action
-    (False for empty slots, for robots lost at some frame or found mid-action, and for overridden
-    ones); ``("agents", "overridden")`` flags robots the loop rather than the policy moved during
-    the step (boundary override, particles entering from outside, tracks lost or found mid-action:
-    masked out of training). ``("state", ...)`` holds the tracked poses (last known for lost
-    slots, zeros for empty ones), the tracked rods, and the task's target, obstacles and sense.
-    A robot that was not present at the start of a step gets the stationary pattern (or the
-    override), whatever the policy chose, as absent robots do in the simulator.
+    is True for a robot tracked at the end frame (False for empty slots and robots lost by
+    then): it is in the world the next step starts from, so the credit's re-simulation keeps it
+    (it pushes the rod and its neighbours whoever steered it). ``("agents", "overridden")``
+    flags robots the loop rather than the policy moved during the step (boundary override,
+    particles entering from outside, robots found mid-action or whose slot went to a new robot,
+    tracks lost and not found again): the training masks them out of the step, as the
+    simulator's overridden robots. A robot whose track drops for a few frames and is found
+    again in its slot keeps its action (no spots while lost). ``("state", ...)`` holds the
+    tracked poses (last known for lost slots, zeros for empty ones), the tracked rods, and the
+    task's target, obstacles and sense. A robot that was not present at the start of a step gets
+    the stationary pattern (or the override), whatever the policy chose, as absent robots do in
+    the simulator.
 
     ``env.driver`` is the laser; every way out of a step leaves it off (``last_pattern`` empty).
     Unusable frames are skipped with a warning; when no usable frame comes within the
@@ -246,7 +250,9 @@ class RigEnv(EnvBase):
             if out is None:
                 return
             self._record(out)
-            yield out[:3]
+            new = np.zeros(self.n_agents, bool)  # slots the tracker gave to a new robot
+            new[[e.slot for e in out[3].events if e.kind == "new"]] = True
+            yield (*out[:3], new)
 
     def _record(self, out, events: bool = True) -> None:
         s = self._stats
@@ -339,8 +345,10 @@ class RigEnv(EnvBase):
         finally:
             self._lock = None
         end_t, poses, tracked, state = self._end
-        overridden = (loop.overridden | loop.intruder | loop.lost | loop.found) & (tracked | present_before)
-        present = tracked & loop.active & ~overridden
+        # the loop, not the policy, moved these (or their robot is gone): masked out of training
+        moved = loop.overridden | loop.intruder | loop.found | (loop.lost & ~tracked)
+        overridden = moved & (tracked | present_before)
+        present = tracked.copy()  # in the world the next step starts from, whoever steered it
         self._robots = np.where(tracked[:, None], poses, self._robots)
         rods = self._rods
         if state is not None:

@@ -75,7 +75,7 @@ def test_turning_the_wrong_way_does_not_stop_a_turn():
     assert not loop.stopped[0]
 
 
-def test_lost_robots_get_no_spots_and_stay_stationary_once_found():
+def test_lost_robots_get_no_spots_and_keep_their_action_when_found_again():
     loop = ActionLoop(2)
     poses = np.array([[0, 0, 0.0], [20, 0, 1.0]])
     both = np.array([True, True])
@@ -83,8 +83,41 @@ def test_lost_robots_get_no_spots_and_stay_stationary_once_found():
     p = loop.update(poses, np.array([True, False]), DT)
     assert p.owner.tolist() == [0] and loop.lost.tolist() == [False, True]
     assert loop.applied.tolist() == [1, NO_SPOTS]
-    p = loop.update(poses, both, 2 * DT)
-    assert p.owner.tolist() == [0, 1] and p.power_uw.tolist() == [2.7, 0.3]
+    p = loop.update(poses, both, 2 * DT)  # one frame without its track: forward again
+    assert p.owner.tolist() == [0, 1] and p.power_uw.tolist() == [2.7, 2.7]
+    assert loop.applied.tolist() == [1, 1] and loop.lost[1] and not loop.found.any()
+
+
+def test_a_robot_found_again_stops_by_its_distance_from_the_actions_start():
+    loop = ActionLoop(1)
+    loop.begin_action(np.array([1]), pose(0, 0, 0.0), ONE, 0.0)
+    loop.update(pose(4.0, 0, 0.0), ONE, DT)
+    loop.update(pose(np.nan, np.nan, np.nan), np.array([False]), 2 * DT)  # dropped: no spots
+    assert loop.update(pose(5.5, 0, 0.0), ONE, 3 * DT).power_uw.tolist() == [2.7]  # 5.5 um < 6
+    assert loop.update(pose(6.2, 0, 0.0), ONE, 4 * DT).power_uw.tolist() == [0.3] and loop.stopped[0]
+
+
+def test_a_turn_found_again_counts_the_turn_made_while_lost():
+    loop = ActionLoop(1)
+    loop.begin_action(np.array([2]), pose(0, 0, 3.0), ONE, 0.0)  # left, across the +-pi wrap
+    loop.update(pose(0, 0, 3.2 - 2 * math.pi), ONE, DT)
+    loop.update(pose(0, 0, 0.0), np.array([False]), 2 * DT)
+    assert loop.update(pose(0, 0, 3.5 - 2 * math.pi), ONE, 3 * DT).n_spots == 2  # 0.5 rad < pi/5
+    assert loop.update(pose(0, 0, 3.65 - 2 * math.pi), ONE, 4 * DT).n_spots == 1  # 0.65 rad
+
+
+def test_a_slot_given_to_a_new_robot_is_stationary_and_flagged():
+    loop = ActionLoop(2)
+    poses = np.array([[0, 0, 0.0], [20, 0, 1.0]])
+    both = np.array([True, True])
+    loop.begin_action(np.array([1, 1]), poses, both, 0.0)
+    loop.update(poses, np.array([True, False]), DT)
+    other = poses + [[0, 0, 0], [0, 30, 0]]  # another robot, 30 um away, took slot 1
+    p = loop.update(other, both, 2 * DT, new=np.array([False, True]))
+    assert p.power_uw.tolist() == [2.7, 0.3] and loop.found.tolist() == [False, True]
+    assert loop.update(other, both, 3 * DT).power_uw.tolist() == [2.7, 0.3]
+    with pytest.raises(ValueError, match="new must be"):
+        loop.update(poses, both, 4 * DT, new=np.array([1, 0]))
 
 
 def test_nan_poses_warn_and_count_as_lost(caplog):

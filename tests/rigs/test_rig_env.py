@@ -155,10 +155,71 @@ def test_the_boundary_override_turns_edge_robots_inward_and_masks_them():
     edge = int(np.argmax(td[K.ROBOTS][0, :, 0].numpy()))
     actions = [1, 1]
     td = act(env, td, actions)
-    assert td[K.AGENTS, K.OVERRIDDEN][0].tolist() == [i == edge for i in range(2)]
-    assert td[K.AGENTS, K.PRESENT][0].tolist() == [i != edge for i in range(2)]
+    assert td[K.AGENTS, K.OVERRIDDEN][0].tolist() == [i == edge for i in range(2)]  # out of training
+    assert td[K.AGENTS, K.PRESENT][0].tolist() == [True, True]  # still in the world
     assert td[K.AGENTS, K.APPLIED_ACTION][0, edge].item() in (2, 3)  # turning towards the centre
     assert float(td[RIG, "overrides"]) == 1.0
+    env.close()
+
+
+class SpyModel:
+    """A re-simulation model that keeps the requests it is asked."""
+
+    def __init__(self, model):
+        self.model, self.requests = model, []
+        self.records_noise = model.records_noise
+
+    def counterfactual_performance(self, request):
+        self.requests.append(request)
+        return self.model.counterfactual_performance(request)
+
+    def success(self, rods, *, target):
+        return self.model.success(rods, target=target)
+
+
+def test_overridden_robots_stay_in_the_next_steps_credit_physics():
+    env = small_env(n_agents=3)
+    td = place(env, [[-30.0, 20.0, 0.0], [70.0, -20.0, 0.0], [-5.0, -10.0, 0.0]])  # one at the edge
+    edge = int(np.argmax(td[K.ROBOTS][0, :, 0].numpy()))
+    td = act(env, td, [1, 1, 1])
+    assert td[K.AGENTS, K.OVERRIDDEN][0].tolist() == [i == edge for i in range(3)]
+    spy = SpyModel(env.sim_model())
+    credit = CounterfactualCredit(spy, candidates="all")
+    root = td.clone()
+    root[K.AGENTS, K.ACTION] = torch.ones(1, 3, dtype=torch.int64)
+    nxt = env.step(root)["next"]
+    credit.compute(root, nxt)
+    (request,) = spy.requests
+    assert request.present.tolist() == [[True, True, True]]  # the edge robot pushes in the re-simulation
+    np.testing.assert_array_equal(request.robots[0], root[K.ROBOTS][0].numpy())
+    env.close()
+
+
+def test_a_robot_whose_track_drops_for_a_frame_keeps_its_action_and_trains():
+    env = small_env(n_agents=2)
+    td = place(env, [[-20.0, 20.0, 0.0], [20.0, -20.0, 0.0]])
+    emu = env.backend.emulator
+    render = emu.camera.render
+    calls = []
+
+    def hide_robot_0_once(robots, *args, **kwargs):  # the third frame of the action misses robot 0
+        calls.append(1)
+        if len(calls) == 3:
+            far = np.linalg.norm(robots[:, :2] - robots[0, :2], axis=1) > 1e-9
+            robots, kwargs = robots[far], {**kwargs, "driven": None}
+        return render(robots, *args, **kwargs)
+
+    emu.camera.render = hide_robot_0_once
+    start = emu.true_state().robots_um.copy()
+    td = act(env, td, [1, 0])
+    loop = env.last_loop
+    slot = int(np.argmin(np.linalg.norm(td[K.ROBOTS][0, :, :2].numpy() - [-20.0, 20.0], axis=1)))
+    assert loop.lost[slot] and not loop.found.any()
+    assert td[K.AGENTS, K.PRESENT][0].all() and not td[K.AGENTS, K.OVERRIDDEN][0].any()
+    moved = np.linalg.norm(emu.true_state().robots_um[0, :2] - start[0, :2])
+    # driven on after the gap: ~0.9 um/s for 3 s (~2.7 um); stationary from frame 3 on, < 1 um
+    assert moved > 2.0 and loop.applied[slot] == 1
+    assert td[K.AGENTS, K.APPLIED_ACTION][0, slot].item() == 1
     env.close()
 
 
@@ -271,8 +332,9 @@ def test_nan_poses_warn_and_the_robot_counts_as_lost(caplog):
     with caplog.at_level(logging.WARNING, logger="swarm_rl.rigs.env"):
         td = act(env, td, FORWARD)
     assert "non-finite" in caplog.text
-    assert td[K.AGENTS, K.OVERRIDDEN][0].tolist() == [True, False, False]  # lost for a frame
-    assert td[K.AGENTS, K.PRESENT][0].tolist() == [False, True, True]
+    assert env.last_loop.lost.tolist() == [True, False, False]  # lost for a frame: no spots then
+    assert td[K.AGENTS, K.OVERRIDDEN][0].tolist() == [False, False, False]  # found again: its action
+    assert td[K.AGENTS, K.PRESENT][0].tolist() == [True, True, True]
     assert torch.isfinite(td[K.ROBOTS]).all() and env.driver.last_pattern.is_off
     env.close()
 
