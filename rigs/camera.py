@@ -214,8 +214,8 @@ class MicroscopeCamera:
         t0 = time.perf_counter()
         static = self._static_for(obstacles)
         normals, frame = self._noise(static)
-        for (y0, y1, x0, x1), counts in self._moving_counts(static, robots, rods, driven):
-            frame[y0:y1, x0:x1] = self._exposed(counts, normals[y0:y1, x0:x1])
+        for index, counts in self._moving_counts(static, robots, rods, driven):
+            frame[index] = self._exposed(counts, normals[index])
         self._frames += 1
         self._prefetch(static)
         self.timings.render_s += time.perf_counter() - t0
@@ -243,8 +243,8 @@ class MicroscopeCamera:
         robots, rods, obstacles, driven = self._inputs(robots_um, rods_um, obstacles_um, driven)
         static = self._static_for(obstacles)
         out = static.counts.copy()
-        for (y0, y1, x0, x1), c in self._moving_counts(static, robots, rods, driven):
-            out[y0:y1, x0:x1] = c
+        for index, c in self._moving_counts(static, robots, rods, driven):
+            out[index] = c
         return out
 
     def normals(self, k: int) -> np.ndarray:
@@ -302,28 +302,66 @@ class MicroscopeCamera:
         return boxes
 
     def _moving_counts(self, static: _Static, robots, rods, driven):
-        """Yield ((y0, y1, x0, x1), counts (y1-y0, x1-x0) float32) for disjoint boxes that hold
-        every pixel the moving objects change; the rest of the frame is ``static.counts``."""
+        """Yield (index, counts float32) for disjoint boxes that hold every pixel the moving
+        objects change (``frame[index]`` has the shape of ``counts``; index: two slices, or two
+        broadcasting index arrays for a stack of equal boxes); the rest is ``static.counts``."""
         h, w = self.shape_px
         boxes = self._draw_moving(self._od, robots, rods, driven)
         r = self._reach
         try:
-            for x0, y0, x1, y1 in _merge_boxes(boxes, r, w, h):
-                # input: the box and the blur's reach around it (zero change beyond the objects)
-                ix0, iy0, ix1, iy1 = max(x0 - r, 0), max(y0 - r, 0), min(x1 + r, w), min(y1 + r, h)
-                od = self._od[iy0:iy1, ix0:ix1]
-                delta = cv2.exp(-od)
-                delta -= np.float32(1.0)
-                delta *= static.t[iy0:iy1, ix0:ix1]
-                if self._ksize:  # reflected at the frame's edges like the full frame's blur
-                    delta = cv2.GaussianBlur(delta, (self._ksize, self._ksize), self._sigma_px)
-                delta = delta[y0 - iy0:y1 - iy0, x0 - ix0:x1 - ix0]
-                delta *= self._signal_counts[y0:y1, x0:x1]
-                delta += static.counts[y0:y1, x0:x1]
-                yield (y0, y1, x0, x1), delta
+            merged = np.array(_merge_boxes(boxes, r, w, h), np.int64).reshape(-1, 4)
+            # boxes whose input (the box and the blur's reach around it) lies inside the frame, of
+            # the commonest size (isolated robots), go through in one stack
+            size = merged[:, 2:] - merged[:, :2]
+            inner = ((merged[:, :2] >= r) & (merged[:, 2:] <= np.array([w, h]) - r)).all(1)
+            stack = np.zeros(len(merged), bool)
+            if inner.sum() > 1:
+                sizes, counts = np.unique(size[inner], axis=0, return_counts=True)
+                stack = inner & (size == sizes[counts.argmax()]).all(1)
+            if stack.sum() < 2:
+                stack[:] = False
+            else:
+                yield self._stacked_counts(static, merged[stack])
+            for x0, y0, x1, y1 in merged[~stack].tolist():
+                yield (slice(y0, y1), slice(x0, x1)), self._box_counts(static, x0, y0, x1, y1)
         finally:
             for x0, y0, x1, y1 in boxes:
                 self._od[y0:y1, x0:x1] = 0.0
+
+    def _box_counts(self, static: _Static, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Counts (y1-y0, x1-x0) of one box: blur(T_s (e^-od - 1)) over the box and the blur's
+        reach around it (clipped to the frame, where the blur reflects as the full frame's does)."""
+        h, w = self.shape_px
+        r = self._reach
+        ix0, iy0, ix1, iy1 = max(x0 - r, 0), max(y0 - r, 0), min(x1 + r, w), min(y1 + r, h)
+        delta = cv2.exp(-self._od[iy0:iy1, ix0:ix1])
+        delta -= np.float32(1.0)
+        delta *= static.t[iy0:iy1, ix0:ix1]
+        if self._ksize:
+            delta = cv2.GaussianBlur(delta, (self._ksize, self._ksize), self._sigma_px)
+        delta = delta[y0 - iy0:y1 - iy0, x0 - ix0:x1 - ix0]
+        delta *= self._signal_counts[y0:y1, x0:x1]
+        delta += static.counts[y0:y1, x0:x1]
+        return delta
+
+    def _stacked_counts(self, static: _Static, boxes: np.ndarray):
+        """(index arrays, counts (m, bh, bw)) of m equal boxes (x0, y0, x1, y1) whose inputs lie
+        inside the frame, blurred as one tall image: a box's pixels reach only its own input."""
+        r = self._reach
+        m = len(boxes)
+        bw, bh = int(boxes[0, 2] - boxes[0, 0]), int(boxes[0, 3] - boxes[0, 1])
+        iy = boxes[:, 1, None, None] - r + np.arange(bh + 2 * r)[None, :, None]  # (m, ih, 1)
+        ix = boxes[:, 0, None, None] - r + np.arange(bw + 2 * r)[None, None, :]  # (m, 1, iw)
+        delta = cv2.exp(-self._od[iy, ix].reshape(m * (bh + 2 * r), bw + 2 * r))
+        delta -= np.float32(1.0)
+        delta *= static.t[iy, ix].reshape(delta.shape)
+        if self._ksize:
+            delta = cv2.GaussianBlur(delta, (self._ksize, self._ksize), self._sigma_px)
+        delta = delta.reshape(m, bh + 2 * r, bw + 2 * r)[:, r:r + bh, r:r + bw]
+        ys, xs = iy[:, r:r + bh], ix[:, :, r:r + bw]
+        delta = delta * self._signal_counts[ys, xs]
+        delta += static.counts[ys, xs]
+        return (ys, xs), delta
 
     # ------------------------------------------------------------------ drawing
     def _robot_appearance(self, n: int) -> np.ndarray:
@@ -402,9 +440,12 @@ class MicroscopeCamera:
         c = self.calibration.um_to_px(rod[:2])
         phi = float(self.calibration.angle_um_to_px(rod[2]))
         h, w = self.shape_px
-        ext = a + b + 2
-        x0, x1 = max(int(c[0] - ext), 0), min(int(c[0] + ext) + 2, w)
-        y0, y1 = max(int(c[1] - ext), 0), min(int(c[1] + ext) + 2, h)
+        # the drawn region: the ellipse grown by the half-pixel edge (rho <= 1 + 0.5 / b), boxed
+        ga, gb = a * (1.0 + 0.5 / b), b + 0.5
+        ex = math.hypot(ga * math.cos(phi), gb * math.sin(phi)) + 1.0
+        ey = math.hypot(ga * math.sin(phi), gb * math.cos(phi)) + 1.0
+        x0, x1 = max(int(c[0] - ex), 0), min(int(c[0] + ex) + 2, w)
+        y0, y1 = max(int(c[1] - ey), 0), min(int(c[1] + ey) + 2, h)
         if x0 >= x1 or y0 >= y1:
             return (0, 0, 0, 0)
         xs = np.arange(x0, x1, dtype=np.float32) - np.float32(c[0])
@@ -454,8 +495,10 @@ class MicroscopeCamera:
         return cv2.sqrt(var)
 
     def _exposed(self, counts: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        shape = counts.shape
+        counts, normals = counts.reshape(-1, shape[-1]), normals.reshape(-1, shape[-1])  # 2-D for cv2
         noise = cv2.multiply(self._sigma(counts), normals)
-        return cv2.add(counts, noise, dtype=self._cv_dtype)  # rounds; saturates at 0 and full scale
+        return cv2.add(counts, noise, dtype=self._cv_dtype).reshape(shape)  # rounds; saturates
 
     # ------------------------------------------------------------------ noise
     def _noise_seed(self, k: int) -> int:

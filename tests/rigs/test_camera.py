@@ -82,17 +82,26 @@ SCENE = dict(
 )
 
 
+_grid = np.stack(np.meshgrid(np.linspace(-55, 55, 4), np.linspace(-55, 55, 3)), -1).reshape(-1, 2)
+SPREAD = dict(robots=np.c_[_grid, np.linspace(0, 6, 12)], rods=np.zeros((0, 3)), obstacles=None,
+              driven=np.arange(12) % 3 == 0)  # isolated robots: their patches go through as one stack
+
+
 @pytest.mark.parametrize("config", [CameraConfig(), CameraConfig(halo_contrast=0.3, dust=12),
                                     CameraConfig(defocus_sigma_um=0.0, dtype="uint16"),
                                     CameraConfig(defocus_sigma_um=2.0)])
-def test_patch_rendering_equals_the_whole_frame_model(config):
+@pytest.mark.parametrize("s", [SCENE, SPREAD], ids=["crowded", "spread"])
+def test_patch_rendering_equals_the_whole_frame_model(config, s):
     cam = MicroscopeCamera(EMU_CAL, (256, 256), config, seed=1)
-    s = SCENE
     fast = cam.counts(s["robots"], s["rods"], s["obstacles"], s["driven"])
     ref = cam.reference_counts(s["robots"], s["rods"], s["obstacles"], s["driven"])
     # float32 sums of a few terms of ~full-scale counts: relative rounding ~1e-7 per operation
     np.testing.assert_allclose(fast, ref, rtol=0, atol=2e-6 * cam._full)
     assert np.abs(ref - cam.counts(np.zeros((0, 3)), obstacles_um=s["obstacles"])).max() > 10  # things drawn
+    static = cam._static_for(np.zeros((0, 2)) if s["obstacles"] is None else s["obstacles"])
+    stacked = [i for i, _ in cam._moving_counts(static, s["robots"], s["rods"], s["driven"])
+               if not isinstance(i[0], slice)]
+    assert len(stacked) == (s is SPREAD)
     frames = [cam.render(s["robots"], s["rods"], s["obstacles"], s["driven"]) for _ in range(2)]
     for k, frame in enumerate(frames):
         same_noise = cam.expose(ref, cam.normals(k))
