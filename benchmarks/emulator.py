@@ -104,7 +104,8 @@ class _Action:
         wall = float(np.mean(self.walls))
         period = self.env.backend.control.action_period_s
         print(f"  {label}: wall per action {wall:6.3f} s ({period / wall:5.1f}x real time; median "
-              f"{np.median(self.walls):.3f} s), CPU of the process {np.mean(self.cpus):.3f} s (all threads)")
+              f"{np.median(self.walls):.3f} s), CPU of the process {np.mean(self.cpus):.3f} s (all threads; "
+              f"{np.mean(self.cpus) - per(noise):.3f} s without the camera's noise thread)")
         print(f"    physics (response) {per(t.physics_s + t.response_s):6.3f} s   camera {per(t.camera_s):6.3f} s "
               f"(waiting for noise {per(wait):.3f} s; noise thread CPU {per(noise):.3f} s beside the loop)")
         rest = wall - per(t.physics_s + t.response_s + t.camera_s + self.track + self.control)
