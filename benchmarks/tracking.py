@@ -11,6 +11,15 @@ The moving episode is the physics engine's experiment preset with random actions
 ``--frames-per-action`` times per 10 s action (33: the lab's 3.3 Hz). trackpy (optional, ``pip install trackpy``) runs
 locate + link on the same frames as an anchor (it gets the flattened |I/I0 - 1| image, on which
 a Janus disc is one bright blob; trackpy has no orientation).
+
+    python benchmarks/tracking.py --emulator-case [--emulator-actions 4] [--compare OLD.py --rounds 5]
+
+The emulator's case instead: 30 robots and a rod at 1024 x 1024, 0.6 um/px, filmed 33 times per
+action while they move; Tracker.update's CPU time per frame split into the frames it searched and
+those it fitted locally (patches around the tracked robots and the rod), the reasons it searched
+instead of fitting locally, and, with --compare, the same frames through another version of
+rigs/tracking.py (e.g. ``git show main:rigs/tracking.py > /tmp/old.py``) in alternating rounds,
+so that a shared machine's load hits both alike: the ratio old / new.
 """
 
 from __future__ import annotations
@@ -275,8 +284,11 @@ def _load_tracking(path):
     """The tracking module of another version (a copy of rigs/tracking.py), for --compare."""
     import importlib.util
 
+    import sys
+
     spec = importlib.util.spec_from_file_location("tracking_compared", path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 
@@ -310,7 +322,7 @@ def emulator_case(args):
     dt_frame = n_sub * params.dt_s
 
     def run(tracker_cls):
-        tracker = tracker_cls(cal, n_max=40, max_step_um=3.0)
+        tracker = tracker_cls(cal, n_max=40, max_step_um=3.0, search_every=args.search_every)
         cpu, searched, reasons, states = [], [], {}, []
         for k, frame in enumerate(frames):
             c0 = time.process_time()
@@ -334,7 +346,8 @@ def emulator_case(args):
         n_seen += len(r)
         n_in += len(truth)
     print(f"\nEmulator case: 30 robots (10 touching the rod) + 1 rod, {emu.shape_px[0]}x{emu.shape_px[1]} px at "
-          f"{cal.um_per_px} um/px, {len(frames)} frames ({n_actions} actions x {fpa}), Tracker(search_every=4)")
+          f"{cal.um_per_px} um/px, {len(frames)} frames ({n_actions} actions x {fpa}), Tracker(search_every="
+          f"{args.search_every})")
     loc = ~searched.astype(bool)
     ms = 1e3 * cpu
     print(f"  searched frames:       {int((~loc).sum()):4d}, CPU per frame median {np.median(ms[~loc]):.2f} ms, "
@@ -350,18 +363,95 @@ def emulator_case(args):
           f"recall {100 * n_seen / n_in:.2f}%")
     if args.compare:
         old = _load_tracking(args.compare)
-        rounds = {"old": [], "new": []}
+        print(f"  side by side with {args.compare}, {args.rounds} rounds, old and new interleaved frame by frame "
+              "(each with its own tracker, the order swapped every frame), CPU time:")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            run(old.Tracker)
-            for _ in range(args.rounds):  # alternating: the machine's load hits both alike
-                rounds["old"].append(run(old.Tracker)[0].sum())
-                rounds["new"].append(run(Tracker)[0].sum())
-        o, n = np.array(rounds["old"]) / len(frames), np.array(rounds["new"]) / len(frames)
-        print(f"  side by side, {args.rounds} alternating rounds of the {len(frames)} frames: old {args.compare} "
-              f"{1e3 * np.median(o):.2f} ms, new {1e3 * np.median(n):.2f} ms CPU per frame (medians of "
-              f"rounds); old / new = {np.median(o / n):.2f} (per-round ratios "
-              f"{', '.join(f'{v:.2f}' for v in o / n)})")
+            per = {"old": np.zeros(len(frames)), "new": np.zeros(len(frames))}
+            for rnd in range(args.rounds + 1):  # round 0 warms the caches
+                trackers = {"old": old.Tracker(cal, n_max=40, max_step_um=3.0, search_every=args.search_every),
+                            "new": Tracker(cal, n_max=40, max_step_um=3.0, search_every=args.search_every)}
+                for k, frame in enumerate(frames):
+                    for name in (("old", "new") if (k + rnd) % 2 else ("new", "old")):
+                        c0 = time.process_time()
+                        trackers[name].update(frame, k * dt_frame)
+                        if rnd:
+                            per[name][k] += time.process_time() - c0
+        o, n = per["old"] / args.rounds, per["new"] / args.rounds
+        print(f"    Tracker.update, the {len(frames)} frames above: old {1e3 * o.mean():.2f} ms, new "
+              f"{1e3 * n.mean():.2f} ms per frame: old / new = {o.sum() / n.sum():.2f}; on the frames the new one "
+              f"fits locally {o[loc].sum() / n[loc].sum():.2f}, on those it searches {o[~loc].sum() / n[~loc].sum():.2f}")
+        compare_detect(old, args, [(frames[k], cal) for k in range(0, len(frames), max(len(frames) // 5, 1))][:5],
+                       "30 robots, 0.6 um/px")
+        rng200 = np.random.default_rng(args.seed)
+        cam200 = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
+        scenes = [packed_scene(rng200, rod=(rng200.uniform(-60, 60), rng200.uniform(-60, 60),
+                                            rng200.uniform(0, np.pi))) for _ in range(5)]
+        compare_detect(old, args, [(cam200.render(sc[0], sc[1]), CAL) for sc in scenes],
+                       "200 robots (66 packed along the rod), 0.5 um/px")
+        # the 200-robot moving episode's loop: one action filmed 33 times
+        robots200, rods200 = scenes[0][0][None], scenes[0][1][None]
+        moving = []
+        acts = rng200.integers(0, 4, size=(1, robots200.shape[1]))
+        for _ in range(fpa):
+            moving.append(cam200.render(robots200[0], rods200[0]))
+            robots200, rods200 = step(robots200, rods200, acts, params, rng200)
+        per = {"old": 0.0, "new": 0.0}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for rnd in range(args.rounds + 1):
+                trackers = {"old": old.Tracker(CAL, n_max=220, max_step_um=3.0, keep_frames=10),
+                            "new": Tracker(CAL, n_max=220, max_step_um=3.0, keep_frames=10)}
+                for k, frame in enumerate(moving):
+                    for name in (("old", "new") if (k + rnd) % 2 else ("new", "old")):
+                        c0 = time.process_time()
+                        trackers[name].update(frame, k * dt_frame)
+                        if rnd:
+                            per[name] += time.process_time() - c0
+        n = args.rounds * len(moving)
+        print(f"    Tracker.update, {len(moving)} frames of the 200-robot moving episode (0.5 um/px): old "
+              f"{1e3 * per['old'] / n:.1f} ms, new {1e3 * per['new'] / n:.1f} ms per frame: old / new = "
+              f"{per['old'] / per['new']:.2f}")
+
+
+def compare_detect(old, args, frames_cal, what):
+    """Standalone detect() of the old and the new version on the same frames, interleaved."""
+    per = {"old": 0.0, "new": 0.0}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for rnd in range(args.rounds + 1):
+            for k, (frame, cal) in enumerate(frames_cal):
+                for name, fn in ((("old", old.detect), ("new", detect)) if (k + rnd) % 2
+                                 else (("new", detect), ("old", old.detect))):
+                    c0 = time.process_time()
+                    fn(frame, cal)
+                    if rnd:
+                        per[name] += time.process_time() - c0
+    n = args.rounds * len(frames_cal)
+    print(f"    detect() alone, {len(frames_cal)} frames of {what}: old {1e3 * per['old'] / n:.1f} ms, new "
+          f"{1e3 * per['new'] / n:.1f} ms per frame: old / new = {per['old'] / per['new']:.2f}")
+
+
+def defocus(args):
+    """The 200-robot scene filmed with a stronger defocus blur: recall, false detections and
+    errors with the default TrackingConfig and with the body test switched off."""
+    from swarm_rl.rigs.tracking import TrackingConfig
+
+    rng = np.random.default_rng(args.seed)
+    robots, rods, packed, _ = packed_scene(rng)
+    print(f"\nDefocus: 200 robots ({packed.sum()} packed), 1 rod, 0.5 um/px")
+    for sigma in args.defocus:
+        cam = MicroscopeCamera(CAL, SHAPE, CameraConfig(defocus_sigma_um=sigma), seed=args.seed + 1)
+        frame = cam.render(robots, rods)
+        for name, cfg in (("default", TrackingConfig()), ("min_body_contrast=-2", TrackingConfig(min_body_contrast=-2.0))):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", TrackingWarning)
+                det = detect(frame, CAL, cfg)
+            r, c, d = match(robots[:, :2], det.robots_um[:, :2])
+            err = (f", position median / p95 {np.median(d):.3f} / {np.percentile(d, 95):.3f} um, heading p95 "
+                   f"{np.percentile(angle_err_deg(det.robots_um[c, 2], robots[r, 2]), 95):.1f} deg" if len(r) else "")
+            print(f"  blur sigma {sigma} um, {name:<22} recall {len(r)}/200 (packed {int(packed[r].sum())}/"
+                  f"{int(packed.sum())}), false {len(det.robots_um) - len(r)}{err}")
 
 
 def main() -> None:
@@ -379,13 +469,21 @@ def main() -> None:
                    help="with --emulator-case: also time this copy of rigs/tracking.py on the same frames "
                         "(e.g. git show main:rigs/tracking.py > /tmp/old.py), alternating rounds")
     p.add_argument("--rounds", type=int, default=5, help="alternating rounds of --compare")
+    p.add_argument("--search-every", type=int, default=4, help="the emulator case's Tracker(search_every=...)")
+    p.add_argument("--defocus", type=float, nargs="+", metavar="SIGMA_UM", default=None,
+                   help="only: the 200-robot scene at these defocus blurs (um), default config and body test off")
     args = p.parse_args()
     cv2.setNumThreads(1)
+    if args.emulator_case:
+        print(f"rig vision benchmark, the emulator's case: cv2 threads {cv2.getNumThreads()}, OpenCV "
+              f"{cv2.__version__}, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        emulator_case(args)
+        return
     print(f"rig vision benchmark: {SHAPE[0]}x{SHAPE[1]} px at {CAL.um_per_px} um/px, cv2 threads "
           f"{cv2.getNumThreads()}, OpenCV {cv2.__version__}")
     print(f"camera: {dataclasses.asdict(CameraConfig())}")
-    if args.emulator_case:
-        emulator_case(args)
+    if args.defocus:
+        defocus(args)
         return
     rng = np.random.default_rng(args.seed)
     cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
