@@ -143,3 +143,29 @@ def test_frames_depend_on_the_seed_and_index_only(monkeypatch):
     assert np.array_equal(b.render(s["robots"], s["rods"]), first[2])
     assert np.array_equal(a.normals(1), b.normals(1)) and not np.array_equal(a.normals(1), a.normals(2))
     assert a.timings.frames == 3 and a.timings.render_s > 0 and a.timings.noise_cpu_s > 0
+
+
+def test_a_forked_process_films_the_same_next_frame():
+    import multiprocessing
+
+    import threading
+
+    import swarm_rl.rigs.camera as camera_module
+
+    s = SCENE
+    cam = MicroscopeCamera(EMU_CAL, (128, 128), seed=5)
+    cam.render(s["robots"], s["rods"])
+    busy = threading.Event()
+    camera_module._worker().submit(busy.wait)  # the next frame's request waits behind this
+    cam._prefetch(cam._static)
+    ctx = multiprocessing.get_context("fork")
+    receive, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=lambda: send.send(cam.render(s["robots"], s["rods"])))
+    child.start()  # the child has no noise thread, and the request it inherits never ends
+    try:
+        assert receive.poll(60), "the forked child gave no frame"  # generous: a loaded machine
+        frame = receive.recv()
+    finally:
+        busy.set()
+        child.join(10)
+    assert child.exitcode == 0 and np.array_equal(frame, cam.render(s["robots"], s["rods"]))
