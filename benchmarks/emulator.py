@@ -3,7 +3,7 @@
     python benchmarks/emulator.py                       # speed + accuracy + credit (a few minutes)
     python benchmarks/emulator.py --actions 3 --episode 10
     python benchmarks/emulator.py --skip-accuracy --baseline-camera f21bcc9   # old/new camera, alternating
-    python benchmarks/emulator.py --zero-shot runs/rot_quick --episodes 10 --steps 100
+    python benchmarks/emulator.py --zero-shot runs/rot_quick_exp --episodes 10 --steps 100
 
 Speed: wall and CPU time of 10 s actions of 30 robots with 1024 x 1024 frames at 3.3 Hz through
 ``make_rig_env`` (virtual clock: the loop's real path), split into physics (spot response +
