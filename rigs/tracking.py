@@ -838,8 +838,8 @@ class _RobotFinder:
         if len(c) < 3:
             return math.nan
         tree = cKDTree(cand)
-        alone = (np.array([len(x) for x in tree.query_ball_point(c, 3.0 * self.r)])
-                 == np.array([len(x) for x in tree.query_ball_point(c, 1.3 * self.r)]))
+        alone = (tree.query_ball_point(c, 3.0 * self.r, return_length=True)
+                 == tree.query_ball_point(c, 1.3 * self.r, return_length=True))
         use = np.zeros(0, np.int64)
         for pick in (ok & alone, (ncc >= self.cfg.min_match) & alone, alone):  # the first with three
             use = np.flatnonzero(pick)
@@ -848,14 +848,11 @@ class _RobotFinder:
         if len(use) < 3:
             return math.nan
         use = use[np.argsort(-ncc[use], kind="stable")[:64]]
-        m = _fit_grid(float(self.r), self.pad)[7][4]
-        sv = sample[use][:, m].astype(np.float64)
+        m, family = _blur_family(float(self.r), self.pad)
+        sv = sample[use][:, m]
         sv -= sv.mean(axis=1, keepdims=True)
-        norm = np.sqrt((sv * sv).sum(axis=1))
-        score = []
-        for b in _BLUR_FAMILY:  # over the family's few templates
-            tc = _fit_grid(float(self.r), self.pad, float(b))[7][5]
-            score.append(float(np.median((sv @ tc) / np.maximum(norm * math.sqrt(float(tc @ tc)), 1e-12))))
+        norm = np.sqrt(np.einsum("ij,ij->i", sv, sv))
+        score = np.median((sv @ family) / np.maximum(norm, 1e-12)[:, None], axis=0)  # (F,)
         k = int(np.argmax(score))
         if 0 < k < len(score) - 1:  # the parabola's peak through the best three
             den = score[k - 1] - 2 * score[k] + score[k + 1]
@@ -1100,6 +1097,20 @@ def _contrast_body(dv, px, py, cap, r):
     core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
     body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
     return contrast, body
+
+
+@functools.lru_cache(maxsize=8)
+def _blur_family(r: float, pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels the normalised correlation uses (M,) bool and, for each blur of _BLUR_FAMILY,
+    the template there minus its mean and divided by its norm, as columns (M', F) float32."""
+    m = _fit_grid(r, pad)[7][4]
+    cols = []
+    for b in _BLUR_FAMILY:  # over the family's few templates, once per radius
+        tc = _fit_grid(r, pad, float(b))[7][5].astype(np.float64)
+        cols.append(tc / math.sqrt(float(tc @ tc)))
+    family = np.stack(cols, -1).astype(np.float32)
+    family.setflags(write=False)
+    return m, family
 
 
 def _blur_px(cfg: TrackingConfig, r_px: float) -> float:
