@@ -277,7 +277,7 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     return _warn_all(det)
 
 
-_BLUR_WARN = 1.4  # a frame whose robots look this many times more (or less) blurred is flagged
+_BLUR_WARN = 1.2  # a frame whose robots look this many times more (or less) blurred is flagged
 
 
 def _blur_message(seen_px: float, assumed_px: float, um_per_px: float) -> str | None:
