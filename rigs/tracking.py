@@ -260,6 +260,13 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     if blur_msg:
         messages.append(blur_msg)
     dark = _dark_regions(dev, c_px, r_px, cfg, calibration)
+    if finder.blur and len(c_px):  # blurred crowds: robots the matched filter missed, off the rods
+        more, more_q = finder.crowd_fits(c_px, lambda c: _off_rods(c, dark[0], r_px, cfg, calibration))
+        if len(more):
+            c_px, quality = np.concatenate([c_px, more]), np.concatenate([quality, more_q])
+            again = _dark_regions(dev, c_px, r_px, cfg, calibration)  # the rods with those left out
+            if len(again[0]) >= len(dark[0]):
+                dark = again
     rods_px, rod_q, bubbles, rod_msgs, bubble_msgs = dark
     messages += rod_msgs
     if len(c_px) and len(rods_px):
@@ -716,6 +723,49 @@ class _RobotFinder:
         best = (resp[:, 0] + np.hypot(resp[:, 1], resp[:, 2])).max(axis=1)  # the score's best cell
         return best.astype(np.float64) / (2.0 * self.cfg.min_score)
 
+    def crowd_fits(self, found: np.ndarray, off_rods) -> tuple[np.ndarray, np.ndarray]:
+        """Robots the matched filter misses in blurred crowds: fits seeded on a grid (every half
+        radius) over the dark pixels between 1.5 and 2.6 radii from the robots ``found`` (K, 3)
+        px (as :meth:`find` returns them) and not on a rod (``off_rods``: (N, 2) px -> (N,) bool),
+        the accepted ones taken best correlation first, each 1.5 radii clear of those taken and
+        found. -> (M, 3) x_px, y_px, heading; (M,) quality."""
+        r, cfg = self.r, self.cfg
+        none = np.zeros((0, 3)), np.zeros(0)
+        h, w = self.dev.shape
+        step = max(int(round(0.5 * r)), 1)
+        ys, xs = np.mgrid[step:h - step:step, step:w - step:step]
+        smooth = cv2.GaussianBlur(self.dev, (0, 0), 0.3 * r)
+        dark = smooth[ys, xs] < -0.08
+        seeds = np.stack([xs[dark], ys[dark]], -1).astype(np.float64)
+        if len(seeds) == 0:
+            return none
+        tree = cKDTree(found[:, :2])
+        d = tree.query(seeds, k=1)[0]
+        seeds = seeds[(d > _EXCLUSION * r) & (d < _DENSE_REACH * r)]
+        if len(seeds):
+            seeds = seeds[off_rods(seeds)]
+        if len(seeds) == 0:
+            return none
+        fitter = _TemplateFit(self.dev, r, self.pad, blur=self.blur)
+        c, cap, amp, ncc = fitter.fit(seeds, self._cap_guess(self.dev, seeds), iterations=6)
+        ok, q = self._accept(c, cap, amp, ncc, seeds, self._score_at(self.dev, c), max_move=2.0 * r)
+        ok &= tree.query(c, k=1)[0] > _EXCLUSION * r
+        if ok.any():
+            ok[ok] = off_rods(c[ok])
+        idx = np.flatnonzero(ok)
+        idx = idx[np.argsort(-ncc[idx], kind="stable")]
+        taken: list[int] = []
+        for i in idx:  # over the accepted fits, best first
+            if taken and np.min(np.hypot(*(c[taken] - c[i]).T)) < _EXCLUSION * r:
+                continue
+            taken.append(int(i))
+        if not taken:
+            return none
+        t = np.array(taken, np.int64)
+        heading = cap[t] + math.pi if cfg.cap_trails else cap[t]
+        heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
+        return np.stack([c[t, 0], c[t, 1], heading], -1), q[t]
+
     def _unflip(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality):
         """A blurred robot's cap alone looks like a robot one radius towards it whose cap faces
         the other way: every fit (K, 2) px, cap angles (K,) is tried again from that other
@@ -1078,6 +1128,7 @@ def _shifted_kernels(r: float, blur: float = 0.0) -> tuple[np.ndarray, int]:
     return out, n
 
 
+_DENSE_REACH = 2.6  # blurred crowds: fits are seeded this many radii around the robots found
 _SPLIT_NCC = 0.93  # a crowded robot fitted this poorly on the frame minus its neighbours may be two
 _SPLIT_DIRECTIONS = np.arange(4) * (np.pi / 4)  # the axes along which such a fit is split in two
 _BLUR_FAMILY = np.arange(1.0, 6.01, 0.5)  # template blurs (px) a frame's blur is read against

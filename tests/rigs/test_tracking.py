@@ -603,3 +603,21 @@ def test_tracker_follows_defocused_robots_between_searches():
         r, c, d = _match(moved, state.robots_um[slots])
         assert len(r) == len(robots) and d.max() < 0.3  # the issue's position p95 bound
     assert local >= 3  # most frames between searches were fitted locally, not searched
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_blurred_crowds_are_searched_around_the_robots_found(seed, monkeypatch):
+    """Packed rows at 0.8 um of blur (fixed seeds): the fits seeded around the robots found find
+    the ones the matched filter misses between them, with no false one."""
+    cal = Calibration(0.5, offset_um=(-96.0, 96.0))
+    robots, rods, _ = _rows_along_a_rod(seed)
+    frame = MicroscopeCamera(cal, (384, 384), CameraConfig(defocus_sigma_um=0.8), seed=seed).render(robots, rods)
+    cfg = TrackingConfig(defocus_sigma_um=0.8)
+    det = detect(frame, cal, cfg)
+    r, c, d = _match(robots, det.robots_um)
+    assert len(r) == len(robots) and len(det.robots_um) == len(robots)  # all found, none false
+    assert np.percentile(d, 95) < 0.75  # blurred packed robots: 0.56-0.70 um measured, not the in-focus bound
+    assert len(det.rods_um) == 1
+    from swarm_rl.rigs import tracking
+    monkeypatch.setattr(tracking._RobotFinder, "crowd_fits", lambda self, found, off: (np.zeros((0, 3)), np.zeros(0)))
+    assert len(_match(robots, detect(frame, cal, cfg).robots_um)[0]) < len(robots)  # without them: missed
