@@ -260,6 +260,13 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     if blur_msg:
         messages.append(blur_msg)
     dark = _dark_regions(dev, c_px, r_px, cfg, calibration)
+    if finder.blur and len(c_px):  # blurred crowds: robots the matched filter missed, off the rods
+        more, more_q = finder.crowd_fits(c_px, lambda c: _off_rods(c, dark[0], r_px, cfg, calibration))
+        if len(more):
+            c_px, quality = np.concatenate([c_px, more]), np.concatenate([quality, more_q])
+            again = _dark_regions(dev, c_px, r_px, cfg, calibration)  # the rods with those left out
+            if len(again[0]) >= len(dark[0]):
+                dark = again
     rods_px, rod_q, bubbles, rod_msgs, bubble_msgs = dark
     messages += rod_msgs
     if len(c_px) and len(rods_px):
@@ -277,7 +284,7 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     return _warn_all(det)
 
 
-_BLUR_WARN = 1.4  # a frame whose robots look this many times more (or less) blurred is flagged
+_BLUR_WARN = 1.2  # a frame whose robots look this many times more (or less) blurred is flagged
 
 
 def _blur_message(seen_px: float, assumed_px: float, um_per_px: float) -> str | None:
@@ -716,6 +723,49 @@ class _RobotFinder:
         best = (resp[:, 0] + np.hypot(resp[:, 1], resp[:, 2])).max(axis=1)  # the score's best cell
         return best.astype(np.float64) / (2.0 * self.cfg.min_score)
 
+    def crowd_fits(self, found: np.ndarray, off_rods) -> tuple[np.ndarray, np.ndarray]:
+        """Robots the matched filter misses in blurred crowds: fits seeded on a grid (every half
+        radius) over the dark pixels between 1.5 and 2.6 radii from the robots ``found`` (K, 3)
+        px (as :meth:`find` returns them) and not on a rod (``off_rods``: (N, 2) px -> (N,) bool),
+        the accepted ones taken best correlation first, each 1.5 radii clear of those taken and
+        found. -> (M, 3) x_px, y_px, heading; (M,) quality."""
+        r, cfg = self.r, self.cfg
+        none = np.zeros((0, 3)), np.zeros(0)
+        h, w = self.dev.shape
+        step = max(int(round(0.5 * r)), 1)
+        ys, xs = np.mgrid[step:h - step:step, step:w - step:step]
+        smooth = cv2.GaussianBlur(self.dev, (0, 0), 0.3 * r)
+        dark = smooth[ys, xs] < -0.08
+        seeds = np.stack([xs[dark], ys[dark]], -1).astype(np.float64)
+        if len(seeds) == 0:
+            return none
+        tree = cKDTree(found[:, :2])
+        d = tree.query(seeds, k=1)[0]
+        seeds = seeds[(d > _EXCLUSION * r) & (d < _DENSE_REACH * r)]
+        if len(seeds):
+            seeds = seeds[off_rods(seeds)]
+        if len(seeds) == 0:
+            return none
+        fitter = _TemplateFit(self.dev, r, self.pad, blur=self.blur)
+        c, cap, amp, ncc = fitter.fit(seeds, self._cap_guess(self.dev, seeds), iterations=6)
+        ok, q = self._accept(c, cap, amp, ncc, seeds, self._score_at(self.dev, c), max_move=2.0 * r)
+        ok &= tree.query(c, k=1)[0] > _EXCLUSION * r
+        if ok.any():
+            ok[ok] = off_rods(c[ok])
+        idx = np.flatnonzero(ok)
+        idx = idx[np.argsort(-ncc[idx], kind="stable")]
+        taken: list[int] = []
+        for i in idx:  # over the accepted fits, best first
+            if taken and np.min(np.hypot(*(c[taken] - c[i]).T)) < _EXCLUSION * r:
+                continue
+            taken.append(int(i))
+        if not taken:
+            return none
+        t = np.array(taken, np.int64)
+        heading = cap[t] + math.pi if cfg.cap_trails else cap[t]
+        heading = np.mod(heading + math.pi, 2 * math.pi) - math.pi
+        return np.stack([c[t, 0], c[t, 1], heading], -1), q[t]
+
     def _unflip(self, fitter: "_TemplateFit", c_fit, cap_fit, amp, quality):
         """A blurred robot's cap alone looks like a robot one radius towards it whose cap faces
         the other way: every fit (K, 2) px, cap angles (K,) is tried again from that other
@@ -838,8 +888,8 @@ class _RobotFinder:
         if len(c) < 3:
             return math.nan
         tree = cKDTree(cand)
-        alone = (np.array([len(x) for x in tree.query_ball_point(c, 3.0 * self.r)])
-                 == np.array([len(x) for x in tree.query_ball_point(c, 1.3 * self.r)]))
+        alone = (tree.query_ball_point(c, 3.0 * self.r, return_length=True)
+                 == tree.query_ball_point(c, 1.3 * self.r, return_length=True))
         use = np.zeros(0, np.int64)
         for pick in (ok & alone, (ncc >= self.cfg.min_match) & alone, alone):  # the first with three
             use = np.flatnonzero(pick)
@@ -848,14 +898,11 @@ class _RobotFinder:
         if len(use) < 3:
             return math.nan
         use = use[np.argsort(-ncc[use], kind="stable")[:64]]
-        m = _fit_grid(float(self.r), self.pad)[7][4]
-        sv = sample[use][:, m].astype(np.float64)
+        m, family = _blur_family(float(self.r), self.pad)
+        sv = sample[use][:, m]
         sv -= sv.mean(axis=1, keepdims=True)
-        norm = np.sqrt((sv * sv).sum(axis=1))
-        score = []
-        for b in _BLUR_FAMILY:  # over the family's few templates
-            tc = _fit_grid(float(self.r), self.pad, float(b))[7][5]
-            score.append(float(np.median((sv @ tc) / np.maximum(norm * math.sqrt(float(tc @ tc)), 1e-12))))
+        norm = np.sqrt(np.einsum("ij,ij->i", sv, sv))
+        score = np.median((sv @ family) / np.maximum(norm, 1e-12)[:, None], axis=0)  # (F,)
         k = int(np.argmax(score))
         if 0 < k < len(score) - 1:  # the parabola's peak through the best three
             den = score[k - 1] - 2 * score[k] + score[k + 1]
@@ -1081,6 +1128,7 @@ def _shifted_kernels(r: float, blur: float = 0.0) -> tuple[np.ndarray, int]:
     return out, n
 
 
+_DENSE_REACH = 2.6  # blurred crowds: fits are seeded this many radii around the robots found
 _SPLIT_NCC = 0.93  # a crowded robot fitted this poorly on the frame minus its neighbours may be two
 _SPLIT_DIRECTIONS = np.arange(4) * (np.pi / 4)  # the axes along which such a fit is split in two
 _BLUR_FAMILY = np.arange(1.0, 6.01, 0.5)  # template blurs (px) a frame's blur is read against
@@ -1100,6 +1148,20 @@ def _contrast_body(dv, px, py, cap, r):
     core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
     body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
     return contrast, body
+
+
+@functools.lru_cache(maxsize=8)
+def _blur_family(r: float, pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels the normalised correlation uses (M,) bool and, for each blur of _BLUR_FAMILY,
+    the template there minus its mean and divided by its norm, as columns (M', F) float32."""
+    m = _fit_grid(r, pad)[7][4]
+    cols = []
+    for b in _BLUR_FAMILY:  # over the family's few templates, once per radius
+        tc = _fit_grid(r, pad, float(b))[7][5].astype(np.float64)
+        cols.append(tc / math.sqrt(float(tc @ tc)))
+    family = np.stack(cols, -1).astype(np.float32)
+    family.setflags(write=False)
+    return m, family
 
 
 def _blur_px(cfg: TrackingConfig, r_px: float) -> float:
