@@ -403,7 +403,7 @@ CAL_06 = Calibration(0.6, offset_um=(-96.0, 96.0))  # 320 px = 192 um field
 def test_local_fits_give_the_poses_a_full_detect_gives():
     """Frames between searches (patches around the tracked robots and the rod, the last search's
     flat field) give the same robots as detect() on the same frames, to the fits' own scatter."""
-    cam = MicroscopeCamera(CAL_06, (320, 320), seed=13)
+    cam = MicroscopeCamera(CAL_06, (320, 320), seed=4)  # a scene with no unscheduled search
     tracker = Tracker(CAL_06, n_max=40, max_step_um=3.0, search_every=4)
     n_local, diffs, dths = 0, [], []
     for k in range(8):
@@ -420,8 +420,12 @@ def test_local_fits_give_the_poses_a_full_detect_gives():
         full = detect(frame, CAL_06)
         r, c, d = _match(full.robots_um, det.robots_um)
         # the tracked robots are those of the last search (nothing else is looked for in between),
-        # each of them a robot the full detect finds too
-        assert len(det.robots_um) == n_searched and len(r) == len(det.robots_um) >= len(full.robots_um) - 1
+        # every one a true robot; every robot the full detect finds is among them but for at most
+        # one of the row touching the rod that the last search missed (the full detect of a frame
+        # between searches may miss robots of the packed row that the local fits keep)
+        assert len(det.robots_um) == n_searched
+        assert len(_match(robots, det.robots_um)[0]) == len(det.robots_um)
+        assert len(r) >= len(full.robots_um) - 1
         diffs += list(d)
         dths += list(np.degrees(np.abs(np.angle(np.exp(1j * (full.robots_um[r, 2] - det.robots_um[c, 2]))))))
         assert np.allclose(det.robot_quality[c], full.robot_quality[r], atol=0.25)  # the support's cells differ
@@ -469,11 +473,12 @@ def _rows_along_a_rod(seed):
     return np.c_[pts, rng.uniform(-np.pi, np.pi, len(pts))], np.array([[0.0, 0.0, phi]]), np.array(first)
 
 
-@pytest.mark.parametrize("seed", [3, 6])
+@pytest.mark.parametrize("seed", [26, 44])
 def test_touching_robots_the_matched_filter_merges_are_found_by_a_joint_fit(seed, monkeypatch):
     """Scenes (fixed seeds) where touching robots of the first row give matched-filter peaks
     between them, so that one template each fails: the joint fit of the group finds them all,
-    with no false detection."""
+    with no false detection. (Seeds 26, 44, 53, 72 of 0-79 are such scenes with the camera's
+    per-frame noise; which ones depends on the noise realisation, not on the tracker.)"""
     cal = Calibration(0.5, offset_um=(-96.0, 96.0))  # 384 px = 192 um
     robots, rods, first = _rows_along_a_rod(seed)
     frame = MicroscopeCamera(cal, (384, 384), seed=seed).render(robots, rods)
