@@ -6,7 +6,8 @@
 shot and read noise, illumination gradient and vignetting, size and contrast jitter), 200 robots
 of which a third are packed in rows along both sides of the rod, touching each other and the
 rod. Timing: detect + link on ONE core (cv2.setNumThreads(1), BLAS threads 1), per frame; the
-target is checked on CPU time (process_time), which a loaded machine inflates less than wall time.
+target is checked on the tracking thread's CPU time (thread_time: the camera's noise thread, which
+draws the next frame meanwhile, is not counted), which a loaded machine inflates less than wall time.
 The moving episode is the physics engine's experiment preset with random actions, filmed
 ``--frames-per-action`` times per 10 s action (33: the lab's 3.3 Hz). trackpy (optional, ``pip install trackpy``) runs
 locate + link on the same frames as an anchor (it gets the flattened |I/I0 - 1| image, on which
@@ -116,11 +117,11 @@ def static_accuracy(args, cam, rng):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", TrackingWarning)
             detect(frame, CAL)  # warm caches
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0 = time.perf_counter(), time.thread_time()
             det = detect(frame, CAL)
             tracker.update_detections(det, 0.0)
             times.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
+            cpu.append(time.thread_time() - c0)
         r, c, d = match(robots[:, :2], det.robots_um[:, :2])
         n_truth += len(robots)
         n_found += len(r)
@@ -194,10 +195,10 @@ def episode(args, rng):
             for f in range(args.frames_per_action):
                 k = a * args.frames_per_action + f
                 frame = cam.render(robots[0], rods[0])
-                t0, c0 = time.perf_counter(), time.process_time()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 state = tracker.update(frame, k * dt_frame)
                 times.append(time.perf_counter() - t0)
-                cpu.append(time.process_time() - c0)
+                cpu.append(time.thread_time() - c0)
                 ambiguous += sum(e.kind == "ambiguous" for e in state.events)
                 truth = robots[0, :, :2]
                 for e in state.events:
@@ -261,10 +262,10 @@ def trackpy_anchor(frames, ours_pos):
         bg = _background(img, TrackingConfig())
         absdev = np.abs(img / bg - 1.0)
         tp.locate(absdev, 13, minmass=5.0, separation=9)  # warm up
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), time.thread_time()
         f = tp.locate(absdev, 13, minmass=5.0, separation=9)
         times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+        cpu.append(time.thread_time() - c0)
         f["frame"] = k
         feats.append(f)
         xy_um = CAL.px_to_um(f[["x", "y"]].to_numpy())
@@ -273,10 +274,10 @@ def trackpy_anchor(frames, ours_pos):
         n_truth += len(robots)
         n_found += len(r)
         n_false += len(f) - len(r)
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0 = time.perf_counter(), time.thread_time()
     tp.link(pd.concat(feats), search_range=6, memory=3)
     link_ms = 1e3 * (time.perf_counter() - t0) / len(frames)
-    link_cpu = 1e3 * (time.process_time() - c0) / len(frames)
+    link_cpu = 1e3 * (time.thread_time() - c0) / len(frames)
     pos = np.array(pos)
     print(f"\ntrackpy {tp.__version__} anchor (locate diameter 13 px + link, same frames, |I/I0 - 1| input, 1 core):")
     print(f"  position error median / p95: {np.median(pos):.3f} / {np.percentile(pos, 95):.3f} um "
@@ -331,9 +332,9 @@ def emulator_case(args):
         tracker = tracker_cls(cal, n_max=40, max_step_um=3.0, search_every=args.search_every)
         cpu, searched, reasons, states = [], [], {}, []
         for k, frame in enumerate(frames):
-            c0 = time.process_time()
+            c0 = time.thread_time()
             state = tracker.update(frame, k * dt_frame)
-            cpu.append(time.process_time() - c0)
+            cpu.append(time.thread_time() - c0)
             searched.append(getattr(tracker, "last_searched", None))
             why = getattr(tracker, "last_fallback", None)
             if why:
@@ -379,10 +380,10 @@ def emulator_case(args):
                             "new": Tracker(cal, n_max=40, max_step_um=3.0, search_every=args.search_every)}
                 for k, frame in enumerate(frames):
                     for name in (("old", "new") if (k + rnd) % 2 else ("new", "old")):
-                        c0 = time.process_time()
+                        c0 = time.thread_time()
                         trackers[name].update(frame, k * dt_frame)
                         if rnd:
-                            per[name][k] += time.process_time() - c0
+                            per[name][k] += time.thread_time() - c0
         o, n = per["old"] / args.rounds, per["new"] / args.rounds
         print(f"    Tracker.update, the {len(frames)} frames above: old {1e3 * o.mean():.2f} ms, new "
               f"{1e3 * n.mean():.2f} ms per frame: old / new = {o.sum() / n.sum():.2f}; on the frames the new one "
@@ -410,10 +411,10 @@ def emulator_case(args):
                             "new": Tracker(CAL, n_max=220, max_step_um=3.0, keep_frames=10)}
                 for k, frame in enumerate(moving):
                     for name in (("old", "new") if (k + rnd) % 2 else ("new", "old")):
-                        c0 = time.process_time()
+                        c0 = time.thread_time()
                         trackers[name].update(frame, k * dt_frame)
                         if rnd:
-                            per[name] += time.process_time() - c0
+                            per[name] += time.thread_time() - c0
         n = args.rounds * len(moving)
         print(f"    Tracker.update, {len(moving)} frames of the 200-robot moving episode (0.5 um/px): old "
               f"{1e3 * per['old'] / n:.1f} ms, new {1e3 * per['new'] / n:.1f} ms per frame: old / new = "
@@ -429,10 +430,10 @@ def compare_detect(old, args, frames_cal, what):
             for k, (frame, cal) in enumerate(frames_cal):
                 for name, fn in ((("old", old.detect), ("new", detect)) if (k + rnd) % 2
                                  else (("new", detect), ("old", old.detect))):
-                    c0 = time.process_time()
+                    c0 = time.thread_time()
                     fn(frame, cal)
                     if rnd:
-                        per[name] += time.process_time() - c0
+                        per[name] += time.thread_time() - c0
     n = args.rounds * len(frames_cal)
     print(f"    detect() alone, {len(frames_cal)} frames of {what}: old {1e3 * per['old'] / n:.1f} ms, new "
           f"{1e3 * per['new'] / n:.1f} ms per frame: old / new = {per['old'] / per['new']:.2f}")
@@ -461,9 +462,9 @@ def defocus(args):
             for frame, (robots, rods, packed, _) in zip(frames, scenes):
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always", TrackingWarning)
-                    c0 = time.process_time()
+                    c0 = time.thread_time()
                     det = detect(frame, CAL, cfg)
-                    cpu.append(time.process_time() - c0)
+                    cpu.append(time.thread_time() - c0)
                 flagged += any("defocus_sigma_um" in str(w.message) for w in caught)
                 r, c, d = match(robots[:, :2], det.robots_um[:, :2])
                 found, found_packed, false = found + len(r), found_packed + int(packed[r].sum()), false + len(det.robots_um) - len(r)
@@ -524,11 +525,11 @@ def main() -> None:
     cam = MicroscopeCamera(CAL, SHAPE, seed=args.seed + 1)
     robots, rods, _, _ = packed_scene(rng)
     cam.render(robots, rods)
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0 = time.perf_counter(), time.thread_time()
     for _ in range(5):
         cam.render(robots, rods)
     print(f"camera render per frame (200 robots, 1 rod): {1e3 * (time.perf_counter() - t0) / 5:.1f} ms wall, "
-          f"{1e3 * (time.process_time() - c0) / 5:.1f} ms CPU")
+          f"{1e3 * (time.thread_time() - c0) / 5:.1f} ms CPU")
     print(f"load average when starting: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (timings are "
           "inflated on a loaded machine)")
     frames, pos = static_accuracy(args, cam, rng)
