@@ -473,12 +473,9 @@ def _rows_along_a_rod(seed):
     return np.c_[pts, rng.uniform(-np.pi, np.pi, len(pts))], np.array([[0.0, 0.0, phi]]), np.array(first)
 
 
-@pytest.mark.parametrize("seed", [26, 44])
-def test_touching_robots_the_matched_filter_merges_are_found_by_a_joint_fit(seed, monkeypatch):
-    """Scenes (fixed seeds) where touching robots of the first row give matched-filter peaks
-    between them, so that one template each fails: the joint fit of the group finds them all,
-    with no false detection. (Seeds 26, 44, 53, 72 of 0-79 are such scenes with the camera's
-    per-frame noise; which ones depends on the noise realisation, not on the tracker.)"""
+def _rows_scene_all_found(seed):
+    """The rows-along-a-rod scene of ``seed`` filmed at 0.5 um/px, detected: every robot found,
+    none false, within the issue's 95th-percentile position bound."""
     cal = Calibration(0.5, offset_um=(-96.0, 96.0))  # 384 px = 192 um
     robots, rods, first = _rows_along_a_rod(seed)
     frame = MicroscopeCamera(cal, (384, 384), seed=seed).render(robots, rods)
@@ -486,6 +483,16 @@ def test_touching_robots_the_matched_filter_merges_are_found_by_a_joint_fit(seed
     r, c, d = _match(robots, det.robots_um)
     assert len(r) == len(robots) and len(det.robots_um) == len(robots)  # all found, none false
     assert np.percentile(d, 95) < 0.3  # the issue's 95th-percentile bound
+    return cal, robots, first, frame, det, r, c
+
+
+@pytest.mark.parametrize("seed", [26, 44])
+def test_touching_robots_the_matched_filter_merges_are_found_by_a_joint_fit(seed, monkeypatch):
+    """Scenes (fixed seeds) where touching robots of the first row give matched-filter peaks
+    between them, so that one template each fails: the joint fit of the group finds them all,
+    with no false detection. (Seeds 26, 44, 53, 72 of 0-79 are such scenes with the camera's
+    per-frame noise; which ones depends on the noise realisation, not on the tracker.)"""
+    cal, robots, first, frame, det, r, c = _rows_scene_all_found(seed)
     e = np.degrees(np.abs(np.angle(np.exp(1j * (det.robots_um[c, 2] - robots[r, 2])))))
     assert np.percentile(e, 95) < 15.0  # the issue's orientation bound
     # without the joint fit, robots of the first row are missed in these scenes
@@ -501,13 +508,7 @@ def test_touching_robots_the_matched_filter_merges_are_found_by_a_joint_fit(seed
 def test_one_fit_across_two_touching_robots_is_split_in_two(seed, monkeypatch):
     """Scenes (fixed seeds) where one template is fitted across two touching robots and passes
     the tests: the split of poorly correlating crowded fits finds both, with no false one."""
-    cal = Calibration(0.5, offset_um=(-96.0, 96.0))
-    robots, rods, _ = _rows_along_a_rod(seed)
-    frame = MicroscopeCamera(cal, (384, 384), seed=seed).render(robots, rods)
-    det = detect(frame, cal)
-    r, c, d = _match(robots, det.robots_um)
-    assert len(r) == len(robots) and len(det.robots_um) == len(robots)  # all found, none false
-    assert np.percentile(d, 95) < 0.3  # the issue's 95th-percentile bound
+    cal, robots, _, frame, _, _, _ = _rows_scene_all_found(seed)
     from swarm_rl.rigs import tracking
     monkeypatch.setattr(tracking._RobotFinder, "_split_merged", lambda self, fitter, *fits: fits[:4])
     merged = detect(frame, cal)
