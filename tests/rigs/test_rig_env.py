@@ -316,19 +316,24 @@ def test_one_bad_frame_is_skipped_and_the_action_goes_on(caplog):
     env.close()
 
 
-def test_nan_poses_warn_and_the_robot_counts_as_lost(caplog):
-    env, source, td = spoilable_env()
+def nan_pose_in_frame(env, frame):
+    """Make the tracker report slot 0's pose as NaN in the ``frame``-th tracked frame (1-based)."""
     update = env.tracker.update_detections
     calls = []
 
-    def nan_slot_0(det, t_s):
+    def spoiled(det, t_s):
         state = update(det, t_s)
         calls.append(t_s)
-        if len(calls) == 4:
+        if len(calls) == frame:
             state.robots_um[0] = np.nan
         return state
 
-    env.tracker.update_detections = nan_slot_0
+    env.tracker.update_detections = spoiled
+
+
+def test_nan_poses_warn_and_the_robot_counts_as_lost(caplog):
+    env, source, td = spoilable_env()
+    nan_pose_in_frame(env, 4)
     with caplog.at_level(logging.WARNING, logger="swarm_rl.rigs.env"):
         td = act(env, td, FORWARD)
     assert "non-finite" in caplog.text
@@ -341,17 +346,7 @@ def test_nan_poses_warn_and_the_robot_counts_as_lost(caplog):
 
 def test_laser_metrics_count_the_frames_without_spots_and_use_the_scanners_peak_power():
     env, source, td = spoilable_env(n_agents=1, device=ScannerLimits(peak_power_uw=250.0))
-    update = env.tracker.update_detections
-    calls = []
-
-    def nan_once(det, t_s):  # the only robot untracked in one frame: no spot for its interval
-        state = update(det, t_s)
-        calls.append(t_s)
-        if len(calls) == 4:
-            state.robots_um[0] = np.nan
-        return state
-
-    env.tracker.update_detections = nan_once
+    nan_pose_in_frame(env, 4)  # the only robot untracked in one frame: no spot for its interval
     seen, send = [], env.driver.send
 
     def record(pattern):  # the patterns as realised (clamped, scheduled)
