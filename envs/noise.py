@@ -70,8 +70,8 @@ def seed_state(key, state):
 
 
 @njit(cache=True, inline="always")
-def next_u64(state):
-    s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
+def _xoshiro_step(s0, s1, s2, s3):
+    """One xoshiro256** step on the state words: (output word, new s0, s1, s2, s3)."""
     result = _rotl(s1 * np.uint64(5), 7) * np.uint64(9)
     t = s1 << np.uint64(17)
     s2 ^= s0
@@ -79,8 +79,13 @@ def next_u64(state):
     s1 ^= s2
     s0 ^= s3
     s2 ^= t
-    s3 = _rotl(s3, 45)
-    state[0], state[1], state[2], state[3] = s0, s1, s2, s3
+    return result, s0, s1, s2, _rotl(s3, 45)
+
+
+@njit(cache=True, inline="always")
+def next_u64(state):
+    result, state[0], state[1], state[2], state[3] = _xoshiro_step(state[0], state[1], state[2],
+                                                                    state[3])
     return result
 
 
@@ -128,15 +133,7 @@ def fill_normals(state, out, count):
     :func:`standard_normal`, with the generator state held in registers on the fast path."""
     s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
     for k in range(count):
-        # xoshiro256** step, inlined
-        r = _rotl(s1 * np.uint64(5), 7) * np.uint64(9)
-        t = s1 << np.uint64(17)
-        s2 ^= s0
-        s3 ^= s1
-        s1 ^= s2
-        s0 ^= s3
-        s2 ^= t
-        s3 = _rotl(s3, 45)
+        r, s0, s1, s2, s3 = _xoshiro_step(s0, s1, s2, s3)
         idx, rabs, x = _ziggurat_word(r)
         if rabs < _KI[idx]:
             out[k] = x

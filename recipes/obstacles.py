@@ -16,9 +16,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-import tyro
 
-from swarm_rl.config import ROTATION_STUDY_TRAIN, TRANSPORT_DEFAULT_TRAIN, TrainingStudyConfig
+from swarm_rl.config import (ROTATION_STUDY_TRAIN, TRANSPORT_DEFAULT_TRAIN, TrainingStudyConfig,
+                             recipe_main)
 
 Layout = Literal["random", "wall", "wall_close", "target_inside_tube", "target_across_tube"]
 
@@ -48,13 +48,8 @@ class ObstaclesConfig(TrainingStudyConfig):
     """Study directory."""
 
     _COUNTS = (*TrainingStudyConfig._COUNTS, "rotation_episode_length", "transport_episode_length")
-
-    def __post_init__(self) -> None:
-        if not self.tasks:
-            raise ValueError("tasks must not be empty")
-        if self.video_steps < 0:
-            raise ValueError(f"video_steps must be >= 0, got {self.video_steps}")
-        super().__post_init__()
+    _RULES = (*TrainingStudyConfig._RULES, ("tasks", bool, "non-empty"),
+              ("video_steps", lambda n: n >= 0, ">= 0"))
 
 
 PRESETS = {
@@ -69,9 +64,8 @@ PRESETS = {
 }
 
 
-def main(args: list[str] | None = None) -> list[dict]:
-    """Parse the CLI, train each task and seed, aggregate; returns the per-task rows."""
-    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="obstacles.py")
+def run(cfg: ObstaclesConfig) -> list[dict]:
+    """Train each task and seed, aggregate; returns the per-task rows."""
     from swarm_rl import studies
     from swarm_rl.envs import make_env
     from swarm_rl.envs.model import SimModelFactory
@@ -120,5 +114,7 @@ def main(args: list[str] | None = None) -> list[dict]:
     return summary
 
 
+main = recipe_main(PRESETS, "obstacles.py", run)  # parse the CLI (a preset, then overrides), then run it
+
 if __name__ == "__main__":
-    main()
+    main(exit_on_error=True)

@@ -18,9 +18,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-import tyro
 
-from swarm_rl.config import QUICK_STUDY_TRAIN, ROTATION_STUDY_TRAIN, TrainingStudyConfig
+from swarm_rl.config import (QUICK_STUDY_TRAIN, ROTATION_STUDY_TRAIN, TrainingStudyConfig,
+                             recipe_main)
 
 Reward = Literal["counterfactual", "team", "torque"]
 
@@ -44,13 +44,8 @@ class RewardComparisonConfig(TrainingStudyConfig):
     """Study directory (one run directory per training inside)."""
 
     _COUNTS = (*TrainingStudyConfig._COUNTS, "episode_length")
-
-    def __post_init__(self) -> None:
-        if not self.rewards:
-            raise ValueError("rewards must not be empty")
-        if not 0 < self.onset_fraction < 1:
-            raise ValueError(f"onset_fraction must be in (0, 1), got {self.onset_fraction}")
-        super().__post_init__()
+    _RULES = (*TrainingStudyConfig._RULES, ("rewards", bool, "non-empty"),
+              ("onset_fraction", lambda f: 0 < f < 1, "in (0, 1)"))
 
 
 PRESETS = {
@@ -63,11 +58,14 @@ PRESETS = {
               RewardComparisonConfig(train=ROTATION_STUDY_TRAIN)),
 }
 
+SUMMARY_LINE = ("{reward}: final {final_mean:.4g} +- {final_std:.2g}, eval {eval_abs_omega_mean:.4g} "
+                "+- {eval_abs_omega_std:.2g}, onset {episodes_to_onset_mean:.3g}, 90% "
+                "{episodes_to_90_mean:.3g} episodes, end fraction {end_fraction_mean:.3g} ({runs} runs)")
+"""What the recipe prints per reward scheme."""
 
-def main(args: list[str] | None = None) -> list[dict]:
-    """Parse the CLI (a preset, then overrides), run the trainings, aggregate; returns
-    summary rows."""
-    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="reward_comparison.py")
+
+def run(cfg: RewardComparisonConfig) -> list[dict]:
+    """Run the trainings, aggregate; returns summary rows."""
     from swarm_rl import studies
     from swarm_rl.envs import make_env
     from swarm_rl.envs.model import SimModelFactory
@@ -104,14 +102,12 @@ def main(args: list[str] | None = None) -> list[dict]:
     png = studies.plot_lines(cfg.study_dir / "learning_curves.png", series, xlabel="training episode",
                              ylabel="rod |omega| (rad/action)", title="Rotation: reward schemes "
                              "(mean +- std over seeds)")
-    for row in summary:
-        print(f"{row['reward']}: final {row['final_mean']:.4g} +- {row['final_std']:.2g}, eval "
-              f"{row['eval_abs_omega_mean']:.4g} +- {row['eval_abs_omega_std']:.2g}, onset "
-              f"{row['episodes_to_onset_mean']:.3g}, 90% {row['episodes_to_90_mean']:.3g} episodes, "
-              f"end fraction {row['end_fraction_mean']:.3g} ({row['runs']} runs)")
+    studies.print_rows(summary, SUMMARY_LINE)
     print(studies.outputs_line(cfg.study_dir / "summary.csv", png))
     return summary
 
 
+main = recipe_main(PRESETS, "reward_comparison.py", run)  # parse the CLI (a preset, then overrides), then run it
+
 if __name__ == "__main__":
-    main()
+    main(exit_on_error=True)

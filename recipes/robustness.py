@@ -18,9 +18,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-import tyro
 
-from swarm_rl.config import ROTATION_STUDY_TRAIN, PolicyStudyConfig
+from swarm_rl.config import ROTATION_STUDY_TRAIN, PolicyStudyConfig, recipe_main
 
 PAPER = ((0.0, 0.2, 0.5, 0.7, 1.0), (1.0, 1.0, 0.3, 0.0, 0.0))
 """The paper's normalised performance against the malfunction fraction (MODEL.md §12.5)."""
@@ -39,10 +38,8 @@ class RobustnessConfig(PolicyStudyConfig):
     study_dir: Path = Path("runs/studies/robustness")
     """Study directory."""
 
-    def __post_init__(self) -> None:
-        if not self.fractions or not all(0.0 <= p <= 1.0 for p in self.fractions):
-            raise ValueError(f"fractions must be values in [0, 1], got {self.fractions}")
-        super().__post_init__()
+    _RULES = (("fractions", lambda f: bool(f) and all(0.0 <= p <= 1.0 for p in f),
+               "values in [0, 1]"),)
 
 
 PRESETS = {
@@ -53,10 +50,14 @@ PRESETS = {
               RobustnessConfig(train=ROTATION_STUDY_TRAIN)),
 }
 
+ROW_LINE = ("p={fraction:.1f}: |omega| {abs_omega_mean:.4g} -> {normalised:.3f} +- {normalised_std:.2f}, "
+            "net {net_normalised:.3f}, above random {above_random:.3f}, changed actions "
+            "{action_changed:.3f}, touching {touch_fraction:.2f}, rod distance {rod_distance:.1f} um")
+"""What the recipe prints per malfunction fraction."""
 
-def main(args: list[str] | None = None) -> list[dict]:
-    """Parse the CLI, get the policy, sweep the fractions, write the outputs; returns the rows."""
-    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="robustness.py")
+
+def run(cfg: RobustnessConfig) -> list[dict]:
+    """Get the policy, sweep the fractions, write the outputs; returns the rows."""
     from torchrl.envs import TransformedEnv
 
     from swarm_rl import load_run, studies
@@ -102,14 +103,12 @@ def main(args: list[str] | None = None) -> list[dict]:
                               [r["net_normalised_std"] for r in rows])},
         xlabel="malfunction fraction", ylabel="performance / performance at p = 0",
         title=f"Robustness ({options['n_agents']} robots)", reference=(*PAPER, "paper Fig. 6C"))
-    for r in rows:
-        print(f"p={r['fraction']:.1f}: |omega| {r['abs_omega_mean']:.4g} -> {r['normalised']:.3f} "
-              f"+- {r['normalised_std']:.2f}, net {r['net_normalised']:.3f}, above random "
-              f"{r.get('above_random', float('nan')):.3f}, changed actions {r['action_changed']:.3f}, "
-              f"touching {r['touch_fraction']:.2f}, rod distance {r['rod_distance']:.1f} um")
+    studies.print_rows(rows, ROW_LINE)
     print(studies.outputs_line(cfg.study_dir / "robustness.csv", png))
     return rows
 
 
+main = recipe_main(PRESETS, "robustness.py", run)  # parse the CLI (a preset, then overrides), then run it
+
 if __name__ == "__main__":
-    main()
+    main(exit_on_error=True)

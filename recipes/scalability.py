@@ -17,9 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import tyro
 
-from swarm_rl.config import ROTATION_STUDY_TRAIN, PolicyStudyConfig
+from swarm_rl.config import ROTATION_STUDY_TRAIN, PolicyStudyConfig, recipe_main
 
 PAPER = ((9, 20, 35), (0.5, 1.0, 1.0))
 """The paper's normalised performance against N where it gives numbers (MODEL.md §12.6: trained
@@ -42,10 +41,8 @@ class ScalabilityConfig(PolicyStudyConfig):
     train_n_agents: int = 30
     """Training size of the policy trained when no run is given (and the normalisation size)."""
 
-    def __post_init__(self) -> None:
-        if not self.sizes or not all(isinstance(n, int) and 1 <= n <= 1000 for n in self.sizes):
-            raise ValueError(f"sizes must be ints in [1, 1000], got {self.sizes}")
-        super().__post_init__()
+    _RULES = (("sizes", lambda s: bool(s) and all(isinstance(n, int) and 1 <= n <= 1000 for n in s),
+               "ints in [1, 1000]"),)
 
 
 PRESETS = {
@@ -56,10 +53,12 @@ PRESETS = {
               ScalabilityConfig(train=ROTATION_STUDY_TRAIN)),
 }
 
+ROW_LINE = "N={n_agents}{how}: |omega| {abs_omega_mean:.4g} -> {normalised:.3f}, touching {touching:.1f} robots"
+"""What the recipe prints per swarm size (``how``: whether retrained there)."""
 
-def main(args: list[str] | None = None) -> list[dict]:
-    """Parse the CLI, get the policy (and the retrained ones), evaluate; returns the rows."""
-    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="scalability.py")
+
+def run(cfg: ScalabilityConfig) -> list[dict]:
+    """Get the policy (and the retrained ones), evaluate; returns the rows."""
     from swarm_rl import load_run, studies
     from swarm_rl.envs import make_env
     from swarm_rl.envs.model import SimModelFactory
@@ -119,13 +118,13 @@ def main(args: list[str] | None = None) -> list[dict]:
     png = studies.plot_lines(cfg.study_dir / "scalability.png", series, xlabel="swarm size N",
                              ylabel=f"|omega| / |omega| at N = {trained_at}", logx=True,
                              title="Scalability", reference=(*PAPER, "paper Fig. 6D (trained at ~35)"))
-    for r in rows + retrained:
-        print(f"N={r['n_agents']}{' (retrained)' if r['retrained'] else ''}: |omega| "
-              f"{r['abs_omega_mean']:.4g} -> {r['normalised']:.3f}, touching {r['touching']:.1f} "
-              f"robots")
+    studies.print_rows([{**r, "how": " (retrained)" if r["retrained"] else ""}
+                        for r in rows + retrained], ROW_LINE)
     print(studies.outputs_line(cfg.study_dir / "scalability.csv", png))
     return rows + retrained
 
 
+main = recipe_main(PRESETS, "scalability.py", run)  # parse the CLI (a preset, then overrides), then run it
+
 if __name__ == "__main__":
-    main()
+    main(exit_on_error=True)

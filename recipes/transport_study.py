@@ -18,9 +18,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import tyro
 
-from swarm_rl.config import QUICK_STUDY_TRAIN, TRANSPORT_DEFAULT_TRAIN, PolicyStudyConfig
+from swarm_rl.config import (QUICK_STUDY_TRAIN, TRANSPORT_DEFAULT_TRAIN, PolicyStudyConfig,
+                             recipe_main)
 
 
 @dataclass(frozen=True)
@@ -54,13 +54,12 @@ class TransportStudyConfig(PolicyStudyConfig):
     """Maximum actions per training episode."""
 
     _COUNTS = (*PolicyStudyConfig._COUNTS, "density_episodes", "density_max_steps")
+    _RULES = (("sizes", bool, "non-empty"), ("budgets", bool, "non-empty"))
 
     def __post_init__(self) -> None:
-        if not self.sizes or not self.budgets:
-            raise ValueError(f"sizes and budgets must not be empty, got {self.sizes}, {self.budgets}")
+        super().__post_init__()
         if max(self.budgets) > self.max_steps:
             raise ValueError(f"every budget must be <= max_steps={self.max_steps}, got {self.budgets}")
-        super().__post_init__()
 
 
 PRESETS = {
@@ -76,9 +75,8 @@ PRESETS = {
 }
 
 
-def main(args: list[str] | None = None) -> dict:
-    """Parse the CLI, get the policies, evaluate, write the outputs; returns the tables."""
-    cfg = tyro.extras.overridable_config_cli(PRESETS, args=args, prog="transport_study.py")
+def run(cfg: TransportStudyConfig) -> dict:
+    """Get the policies, evaluate, write the outputs; returns the tables."""
     from swarm_rl import load_run, studies
     from swarm_rl.envs import make_env
     from swarm_rl.envs.model import SimModelFactory
@@ -156,16 +154,16 @@ def main(args: list[str] | None = None) -> dict:
                      [r["success_rate"] for r in budget_rows if r["n_agents"] == n and r["policy"] == str(run)],
                      None) for n in cfg.sizes}, xlabel="action budget", ylabel="success rate",
         title="Transport success (not retrained)")
-    for r in size_rows:
-        print(f"N={r['n_agents']} ({r['policy']}): success {r['success_rate']:.2f} +- "
-              f"{r['success_sem']:.2f} over {r['episodes']} episodes")
-    for r in strategy_rows:
-        print(f"{r['start']}: success {r['success_rate']:.2f}; median angle difference "
-              f"{r['median_angle_far_deg']:.1f} deg beyond {cfg.near_um:g} um, "
-              f"{r['median_angle_near_deg']:.1f} deg within")
+    studies.print_rows(size_rows, "N={n_agents} ({policy}): success {success_rate:.2f} +- "
+                                  "{success_sem:.2f} over {episodes} episodes")
+    studies.print_rows(strategy_rows, "{start}: success {success_rate:.2f}; median angle difference "
+                                      "{median_angle_far_deg:.1f} deg beyond " f"{cfg.near_um:g} um, "
+                                      "{median_angle_near_deg:.1f} deg within")
     print(studies.outputs_line(cfg.study_dir / "success_vs_size.csv", png))
     return {"size": size_rows, "budget": budget_rows, "strategy": strategy_rows}
 
 
+main = recipe_main(PRESETS, "transport_study.py", run)  # parse the CLI (a preset, then overrides), then run it
+
 if __name__ == "__main__":
-    main()
+    main(exit_on_error=True)

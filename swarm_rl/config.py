@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import tyro
 
@@ -321,7 +321,8 @@ class StudyConfig:
     """What every study recipe has: its directory, the training of its runs and where they run.
 
     Study recipes subclass it (or one of the two below) with their own fields; ``_COUNTS`` names
-    the fields that must be >= 1, checked in ``__post_init__``.
+    the fields that must be >= 1 and ``_RULES`` holds ``(field, test, what it must be)`` triples
+    for the other checks, all made in ``__post_init__`` (a ValueError naming the field).
     """
 
     study_dir: Path = Path("runs/studies")
@@ -333,9 +334,12 @@ class StudyConfig:
     """Where the trainings run: local worker processes or Ray (flags without a prefix)."""
 
     _COUNTS: ClassVar[tuple[str, ...]] = ()
+    _RULES: ClassVar[tuple[tuple[str, Callable[[Any], bool], str], ...]] = ()
     _QUICK: ClassVar[Mapping[str, object]] = {}
 
     def __post_init__(self) -> None:
+        for name, test, must_be in self._RULES:
+            _check(test(getattr(self, name)), f"{name} must be {must_be}", getattr(self, name))
         check_at_least_one(self, self._COUNTS)
 
     @classmethod
@@ -392,13 +396,9 @@ class TrainingStudyConfig(StudyConfig):
 
     _COUNTS: ClassVar[tuple[str, ...]] = ("n_agents", "final_eval_episodes", "final_eval_steps",
                                           "final_eval_envs")
+    _RULES = (("seeds", bool, "non-empty"),)
     _QUICK: ClassVar[Mapping[str, object]] = {"seeds": (0,), "final_eval_episodes": 2,
                                               "final_eval_envs": 2}
-
-    def __post_init__(self) -> None:
-        if not self.seeds:
-            raise ValueError("seeds must not be empty")
-        super().__post_init__()
 
 
 def recipe_main(presets: Mapping, prog: str, run: Callable) -> Callable:

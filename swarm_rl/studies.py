@@ -475,6 +475,18 @@ def log_study_scalars(study_dir: str | os.PathLike, tag: str, points: Sequence[t
         logger.close()
 
 
+class _NanForMissing(dict):
+    def __missing__(self, key):
+        return float("nan")
+
+
+def print_rows(rows: Sequence[Mapping], line: str) -> None:
+    """Print one line per row: ``line`` is a ``str.format`` template over the row's keys (a key
+    the row lacks reads as nan), e.g. ``"N={n_agents}: |omega| {abs_omega_mean:.4g}"``."""
+    for row in rows:
+        print(line.format_map(_NanForMissing(row)))
+
+
 def outputs_line(csv_path: str | os.PathLike, png: Path | None) -> str:
     """The line a study recipe prints last: its main CSV and its PNG, or how to get the PNG."""
     return f"{csv_path}" + (f", {png}" if png else " (no PNG: pip install 'swarm-rl[plots]')")

@@ -50,7 +50,7 @@ def test_quick_factory_defaults_and_overrides():
         Path("runs/studies/x-quick"), QUICK_STUDY_TRAIN, 3, 30)
     cfg = TrainingStudyConfig.quick("y", n_agents=4)
     assert (cfg.seeds, cfg.n_agents, cfg.final_eval_episodes) == ((0,), 4, 2)
-    with pytest.raises(ValueError, match="seeds must not be empty"):
+    with pytest.raises(ValueError, match="seeds must be non-empty"):
         TrainingStudyConfig(seeds=())
 
 
