@@ -1,9 +1,9 @@
 """Evaluation episodes of a trained policy: per-episode task metrics, optional rendered frames.
 
 Used by the training loop (``eval/`` scalars) and by ``recipes/evaluate.py``. The env is any
-batched env with the swarm key contract; it is stepped with ``step_and_maybe_reset`` and only
-each env's first episode of a round is counted, so transport episodes of unequal length are
-handled without padding. B = envs.
+batched env with the swarm key contract; it is stepped with ``step_and_maybe_reset``, every env
+running episode after episode, and the first episodes started are counted (see
+:func:`evaluate`). B = envs.
 """
 
 from __future__ import annotations
@@ -65,34 +65,39 @@ def evaluate(
     counts, back-and-forth jitter does not), its
     ``length``, ``return`` (sum of the mean robot reward) and, where the env writes ``"success"``,
     ``success`` (0/1) and ``time_to_success`` (NaN if it failed).
+
+    Every env runs episode after episode (an env whose episode ends starts the next at once), so
+    episodes of unequal length, such as transport's, keep all B envs busy instead of waiting for
+    the slowest one of a round. The episodes counted are the first ``episodes`` *started*
+    (numbered in the order they start, in env order at the first reset): which episodes are
+    counted does not depend on how they go, so short (successful) episodes are not favoured. The
+    call ends as soon as those are finished. The rendered frames are of env 0's first episode.
     """
     if episodes <= 0 or max_steps <= 0:
         raise ValueError(f"episodes and max_steps must be positive, got {episodes}, {max_steps}")
-    results: list[dict[str, float]] = []
     frames: list[np.ndarray] = []
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with torch.no_grad(), set_exploration_type(mode):
-        while len(results) < episodes:
-            want = min(episodes - len(results), env.batch_size.numel())
-            results += _one_round(policy, env, max_steps, want,
-                                  frames if (render_frames and not frames) else None,
-                                  render_frames, render_stride)
+        results = _run_episodes(policy, env, episodes, max_steps,
+                                frames if render_frames else None, render_frames, render_stride)
     return EvalResult(results, frames)
 
 
-def _one_round(policy, env, max_steps, want, frames, render_frames, render_stride):
+def _run_episodes(policy, env, episodes, max_steps, frames, render_frames, render_stride):
     td = env.reset()
     view = view_for(env, td) if frames is not None else None  # one field of view per episode
     B = env.batch_size.numel()
-    active = torch.ones(B, dtype=torch.bool)
+    slot_episode = torch.arange(B)  # the number of the episode each env is running
+    next_episode = B
     sums: dict[str, torch.Tensor] = {}
     ret = torch.zeros(B, dtype=torch.float64)
     length = torch.zeros(B, dtype=torch.int64)
     success = torch.zeros(B, dtype=torch.bool)
-    has_success = False
     net = torch.zeros(B, dtype=torch.float64)
-    has_rods = False
-    for t in range(max_steps):
+    has_success = has_rods = False
+    results: list[dict[str, float] | None] = [None] * episodes
+    finished = 0
+    while finished < episodes:
         td = policy(td)
         trans, td = env.step_and_maybe_reset(td)
         trans = trans.reshape(B)
@@ -100,44 +105,53 @@ def _one_round(policy, env, max_steps, want, frames, render_frames, render_strid
         for name in STEP_METRICS:
             if name in metrics:
                 sums.setdefault(name, torch.zeros(B, dtype=torch.float64))
-                sums[name] += torch.where(active, metrics[name], 0.0)
+                sums[name] += metrics[name].double()
         rods0, rods1 = trans.get(K.RODS, None), trans.get(("next", *K.RODS), None)
         if rods0 is not None and rods1 is not None:  # signed rotation, for the net rate
             dphi = torch.remainder(rods1[..., 2] - rods0[..., 2] + math.pi / 2, math.pi) - math.pi / 2
-            net += torch.where(active, dphi.double().mean(-1), 0.0)
+            net += dphi.double().mean(-1)
             has_rods = True
         for name, value in _action_metrics(trans).items():
             sums.setdefault(name, torch.zeros(B, dtype=torch.float64))
-            sums[name] += torch.where(active, value, 0.0)
+            sums[name] += value
         if "reward" in metrics:
-            ret += torch.where(active, metrics["reward"], 0.0)
-        length += active.long()
-        if frames is not None and len(frames) < render_frames and active[0] and t % render_stride == 0:
+            ret += metrics["reward"].double()
+        length += 1
+        if (frames is not None and len(frames) < render_frames and slot_episode[0] == 0
+                and (length[0] - 1) % render_stride == 0):
             if view is None:
                 frames.append(np.asarray(env.render()))
             else:
-                lines = [f"action {t + 1} (t = {(t + 1) * ACTION_S:g} s)", *step_overlay(trans)]
+                t = int(length[0])
+                lines = [f"action {t} (t = {t * ACTION_S:g} s)", *step_overlay(trans)]
                 frames.append(annotate(np.asarray(env.render(0, **view.render_kwargs())), view,
                                        lines=lines))
         succ = trans.get(("next", K.SUCCESS), None)
         if succ is not None:
             has_success = True
-            success |= succ.reshape(B) & active
-        active &= ~trans.get(("next", "done")).reshape(B)
-        if not active[:want].any():
-            break
-    out = []
-    for b in range(want):
-        ep = {name: float(s[b] / max(int(length[b]), 1)) for name, s in sums.items()}
-        ep["length"] = float(length[b])
-        if has_rods:
-            ep["net_omega"] = abs(float(net[b])) / max(int(length[b]), 1)
-        ep["return"] = float(ret[b])
-        if has_success:
-            ep["success"] = float(success[b])
-            ep["time_to_success"] = float(length[b]) if success[b] else float("nan")
-        out.append(ep)
-    return out
+            success |= succ.reshape(B)
+        done = trans.get(("next", "done")).reshape(B)
+        cut = ~done & (length >= max_steps)  # at the bound here, but the env would go on
+        for b in torch.nonzero(done | cut).flatten().tolist():
+            k = int(slot_episode[b])
+            if k < episodes:
+                ep = {name: float(v[b] / int(length[b])) for name, v in sums.items()}
+                ep["length"] = float(length[b])
+                if has_rods:
+                    ep["net_omega"] = abs(float(net[b])) / int(length[b])
+                ep["return"] = float(ret[b])
+                if has_success:
+                    ep["success"] = float(success[b])
+                    ep["time_to_success"] = float(length[b]) if success[b] else float("nan")
+                results[k] = ep
+                finished += 1
+            for v in (*sums.values(), ret, length, success, net):
+                v[b] = 0
+            slot_episode[b], next_episode = next_episode, next_episode + 1
+        if cut.any() and finished < episodes:  # start the next episode in those envs too
+            td.set("_reset", cut.reshape(*env.batch_size, 1))
+            td = env.reset(td).exclude("_reset")
+    return results
 
 
 def _action_metrics(trans: TensorDictBase) -> dict[str, torch.Tensor]:

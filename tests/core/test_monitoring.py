@@ -62,7 +62,7 @@ def test_episode_tracker_spans_batches():
     assert finished["length"] == [5.0, 5.0]  # 3 steps in the first batch + 2 in the second
 
 
-def test_evaluate_counts_each_envs_first_episode():
+def test_evaluate_counts_episodes_and_renders_the_first():
     torch.manual_seed(0)
     env = make_standin_env(num_envs=2, seed=0, episode_length=4)
     result = evaluate(make_policy(10), env, episodes=3, max_steps=10, render_frames=2,
@@ -70,6 +70,44 @@ def test_evaluate_counts_each_envs_first_episode():
     assert len(result.episodes) == 3 and all(e["length"] == 4 for e in result.episodes)
     assert len(result.frames) == 2 and result.frames[0].dtype.name == "uint8"
     assert 0 <= result.summary()["reward"] <= 1
+
+
+class _UnequalEpisodes:
+    """A stand-in env whose env 0 runs episodes of 2 actions and env 1 of 9; counts steps."""
+
+    def __new__(cls):
+        env = make_standin_env(num_envs=2, seed=0, episode_length=100)
+        env.steps_taken = 0
+        step = env._step
+
+        def _step(td):
+            out = step(td)
+            env.steps_taken += 1
+            done = env._count.reshape(-1) >= torch.tensor([2, 9])
+            out.set("truncated", done.reshape(2, 1))
+            out.set("done", done.reshape(2, 1).clone())
+            return out
+
+        env._step = _step
+        return env
+
+
+def test_evaluate_keeps_every_env_busy_and_counts_the_first_episodes_started():
+    torch.manual_seed(0)
+    env = _UnequalEpisodes()
+    result = evaluate(make_policy(10), env, episodes=4, max_steps=50)
+    # episodes 0 (env 0), 1 (env 1), then 2 and 3 in env 0 while env 1 is still in episode 1:
+    # the long episode is counted (it started second), and the call ends when it ends
+    assert [e["length"] for e in result.episodes] == [2.0, 9.0, 2.0, 2.0]
+    assert env.steps_taken == 9  # not 2 rounds x 9 waiting for the slowest env
+
+
+def test_evaluate_starts_a_new_episode_where_it_cut_one_at_max_steps():
+    torch.manual_seed(0)
+    env = make_standin_env(num_envs=1, seed=0, episode_length=5)
+    result = evaluate(make_policy(10), env, episodes=3, max_steps=3)
+    # without the reset after a cut, the env's own bound (5) would end the second episode at 2
+    assert [e["length"] for e in result.episodes] == [3.0, 3.0, 3.0]
 
 
 def test_summary_skips_nan_and_files_are_written(tmp_path):
