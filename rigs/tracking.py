@@ -1252,6 +1252,7 @@ class _TemplateFit:
         self.dev, self.r, self.pad = dev, r, pad
         grid = _fit_grid(float(r), int(pad), float(blur))
         self.u, self.v, self.window, self._in, self.uf, self.vf = grid[:6]
+        self._win_in = self.window.reshape(-1)[self._in]  # the window's weights at its pixels
         self.template = grid[6] if template is None else template
         # the template's terms of the normal equations: shared while the template is the generic one
         self._jac = grid[7] if template is None or template is grid[6] else _fit_jacobian(
@@ -1297,22 +1298,35 @@ class _TemplateFit:
         k, p = len(c), self.u.shape[0]
         if k == 0:
             return
+        # the sprites at the window's pixels only (its weight is 0 elsewhere)
         cint = np.rint(c).astype(np.int64)
-        dx = self.u[None] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]  # pixel - centre
-        dy = self.v[None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
-        ca = np.cos(angle).astype(np.float32)[:, None, None]
-        sa = np.sin(angle).astype(np.float32)[:, None, None]
-        tu = dx * ca + dy * sa + self.pad  # template column
-        tv = -dx * sa + dy * ca + self.pad
-        sprites = cv2.remap(self.template, tu.reshape(k, p * p), tv.reshape(k, p * p), cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).reshape(k, p, p)
-        sprites *= ((sign * amp).astype(np.float32)[:, None, None] * self.window[None])
+        dx = self.uf[None] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None]  # pixel - centre
+        dy = self.vf[None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None]
+        ca = np.cos(angle).astype(np.float32)[:, None]
+        sa = np.sin(angle).astype(np.float32)[:, None]
+        tu = dx * ca + dy * sa + np.float32(self.pad)  # template column
+        tv = dy * ca - dx * sa + np.float32(self.pad)
+        sprites = cv2.remap(self.template, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=0.0)
+        sprites *= (sign * amp).astype(np.float32)[:, None] * self._win_in[None]
+        # every robot's window pixels at once, in the robots' order (overlaps accumulate as a loop
+        # over the robots would); pixels outside the frame are dropped
         h, w = img.shape
-        for i in range(k):  # over robots, a whole-patch operation each
-            x0, y0 = int(cint[i, 0]) - self.pad, int(cint[i, 1]) - self.pad
-            ax, ay, bx, by = max(x0, 0), max(y0, 0), min(x0 + p, w), min(y0 + p, h)
-            if ax < bx and ay < by:
-                img[ay:by, ax:bx] -= sprites[i, ay - y0:by - y0, ax - x0:bx - x0]
+        x, y = cint[:, 0], cint[:, 1]
+        ou, ov = self.uf.astype(np.int64), self.vf.astype(np.int64)
+        pad = self.pad
+        if ((x >= pad) & (x < w - pad) & (y >= pad) & (y < h - pad)).all():
+            flat = (y * w + x)[:, None] + (ov * w + ou)[None]
+            vals = sprites
+        else:
+            rows = np.broadcast_to(y[:, None] + ov[None], sprites.shape)
+            cols = np.broadcast_to(x[:, None] + ou[None], sprites.shape)
+            inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+            flat, vals = rows[inside] * w + cols[inside], sprites[inside]
+        if img.flags.c_contiguous:
+            np.subtract.at(img.reshape(-1), flat.reshape(-1), vals.reshape(-1))
+        else:
+            np.subtract.at(img, np.divmod(flat.reshape(-1), w), vals.reshape(-1))
 
     def fit_deblended(self, residual, c, angle, amp, iterations: int = 2, start=None, partners=None):
         """Refit robots on ``residual`` (the frame minus every robot's fitted template, theirs
