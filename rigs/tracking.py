@@ -274,9 +274,7 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
         c_px, quality = c_px[keep], quality[keep]
     if len(c_px):
         quality = _flag_near(quality, c_px[:, :2], bubbles, r_px)
-        edge = ((c_px[:, 0] < r_px) | (c_px[:, 1] < r_px) | (c_px[:, 0] > w - 1 - r_px)
-                | (c_px[:, 1] > h - 1 - r_px))
-        quality[edge] *= 0.5
+        quality[_at_edge(c_px, (h, w), r_px)] *= 0.5
     if memory is not None:
         memory.keep(frame, bg, dev, c_px, rods_px, rod_q, bubbles, bubble_msgs, r_px, cfg, calibration)
     det = _detections(c_px, quality, rods_px, rod_q, messages, cfg, calibration)
@@ -384,6 +382,14 @@ class _SearchMemory:
         self.shape = (h, w)
 
 
+def _at_edge(xy_px: np.ndarray, shape: tuple[int, int], r_px: float) -> np.ndarray:
+    """(K,) bool: the centre (K, 2) px lies less than a radius ``r_px`` from the border of a frame
+    of ``shape`` (H, W): the robot is partly outside it."""
+    h, w = shape
+    return ((xy_px[:, 0] < r_px) | (xy_px[:, 1] < r_px) | (xy_px[:, 0] > w - 1 - r_px)
+            | (xy_px[:, 1] > h - 1 - r_px))
+
+
 def _explained(shape_s, robots_px, rods_px, r_px, margin_px, cfg: TrackingConfig, cal: Calibration):
     """(hs, ws) uint8 mask of the sampled pixels that robots (K, 2+) px (discs of r + margin) and
     rods (R, 3) px (their outline grown by margin) cover, on the grid of every _SAMPLE-th pixel."""
@@ -460,12 +466,18 @@ def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemo
             cv2.subtract(d, 1.0, dst=d)
             residual[ya:yb, xa:xb] = d
     c_px, quality = finder.find_from(prior_px)
-    if len(c_px) != len(prior_px):
-        return "a tracked robot was not found within a radius of where it was"
+    # a robot partly outside the frame may have left it: it is lost, no search (one that comes
+    # back is seen by the sparse check or found by the next search)
+    edge = _at_edge(prior_px, (h, w), r)
+    found = ~edge
     if len(c_px):
         dist, idx = cKDTree(c_px[:, :2]).query(prior_px, k=1)
-        if (dist > r).any() or len(np.unique(idx)) < len(idx):
+        found = dist <= r
+        if not found[~edge].all() or len(np.unique(idx[found])) < found.sum() or len(c_px) != found.sum():
             return "a tracked robot was not found within a radius of where it was"
+        prior_quality, idx = prior_quality[found], idx[found]
+    elif not edge.all():
+        return "a tracked robot was not found within a radius of where it was"
     # ---- the rods, refined where they were
     rods, rod_q = [], []
     for rod, q_prev in zip(mem.rods_px, mem.rod_quality):  # over rods, few
@@ -481,10 +493,10 @@ def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemo
         return "a tracked robot lies inside a rod's outline"
     if len(c_px):
         quality = _flag_near(quality, c_px[:, :2], mem.bubbles, r)
-        edge = ((c_px[:, 0] < r) | (c_px[:, 1] < r) | (c_px[:, 0] > w - 1 - r) | (c_px[:, 1] > h - 1 - r))
-        quality[edge] *= 0.5
+        # (the halving of a robot partly outside the frame does not count: a search halves it too)
         if ((quality[idx] < cfg.min_quality) & (prior_quality >= cfg.min_quality)).any():
             return "a robot's quality dropped below min_quality"
+        quality[_at_edge(c_px, (h, w), r)] *= 0.5
     mem.rods_px, mem.rod_quality = rods_px, rod_q
     messages += mem.bubble_msgs
     return _detections(c_px, quality, rods_px, rod_q, messages, cfg, cal)
@@ -1713,10 +1725,13 @@ class Tracker:
         the tracked robots fitted and the rods refined in patches around where they were; link
         the result with :meth:`update_detections`."""
         self.last_fallback = None
-        lost = (self._assigned & (self._missed > 0)).any()
-        if (self._since_search + 1 < self.search_every and self._assigned.any() and not lost
+        lost = self._assigned & (self._missed > 0)
+        if lost.any() and self._memory.ready:  # robots that left across the frame's edge: no search
+            lost[lost] = ~_at_edge(self.calibration.um_to_px(self._pos[lost, :2]), self._memory.shape,
+                                   0.5 * self.config.robot_diameter_um / self.calibration.um_per_px)
+        if (self._since_search + 1 < self.search_every and self._assigned.any() and not lost.any()
                 and self._memory.ready):
-            slots = np.flatnonzero(self._assigned)
+            slots = np.flatnonzero(self._assigned & (self._missed == 0))
             prior_px = self.calibration.um_to_px(self._pos[slots, :2])
             out = _detect_local(frame, self.calibration, self.config, self._memory, prior_px,
                                 self._quality[slots], self.max_step_um)
