@@ -442,6 +442,37 @@ def test_local_fits_give_the_poses_a_full_detect_gives():
     assert np.median(dths) < 1.0 and max(dths) < 10.0
 
 
+def test_tracker_fits_locally_while_a_robot_is_out_across_the_edge():
+    """A robot that walks out across the frame's edge is lost there without forcing a search of
+    every frame; when it walks back in, the sparse check sees it, the frame is searched and the
+    robot is found in its old slot; the others keep theirs throughout."""
+    cam = MicroscopeCamera(CAL, SHAPE, seed=13)
+    tracker = Tracker(CAL, n_max=6, max_step_um=3.0, search_every=100, keep_frames=8)
+    robots = np.array([[-30.0, 20.0, 0.5], [10.0, -25.0, -1.0], [54.0, 5.0, 2.0]])
+    xs = [54.0, 56.5, 59.0, 61.5, 64.0, 66.5, 69.0, 66.5, 64.0, 61.5, 59.0, 56.5]  # the edge is at 64 um
+    searched, kinds = [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrackingWarning)
+        for k, x in enumerate(xs):
+            robots[2, 0] = x
+            s = tracker.update(cam.render(robots), 0.3 * k)
+            searched.append(tracker.last_searched)
+            kinds += [(e.kind, e.slot) for e in s.events]
+            r, c, d = _match(robots, s.robots_um[s.present])
+            assert len(r) == s.present.sum() and d.max() < 0.3  # no false ones
+            slots = np.flatnonzero(s.present)[c[np.argsort(r)]]
+            if k == 0:
+                first = slots
+            assert np.array_equal(slots[:2], first[:2])  # the two inside are always seen, in their slots
+            if x < 60.0:  # more than a radius inside the field
+                assert len(r) == 3 and slots[2] == first[2]  # and the third in its own slot
+    lost = [i for i, (kind, slot) in enumerate(kinds) if kind == "lost"]
+    assert len(lost) == 1 and kinds[lost[0]][1] == first[2] and ("found", first[2]) in kinds
+    assert not any(kind in ("new", "freed") for kind, _ in kinds[3:])
+    # out of view (frames 5 to 7) it forces no search; the frames where it shows again are searched
+    assert not any(searched[1:8]) and searched[-2] and not searched[-1]
+
+
 def test_tracker_keeps_robots_that_move_far_between_searches():
     """Robots stepping 2 um (4 px) a frame: a fit from the last position can slide onto the
     robot's outline; the tracker then looks for it around there instead of losing it."""
