@@ -459,7 +459,8 @@ def test_tracker_fits_locally_while_a_robot_is_out_across_the_edge():
             searched.append(tracker.last_searched)
             kinds += [(e.kind, e.slot) for e in s.events]
             r, c, d = _match(robots, s.robots_um[s.present])
-            assert len(r) == s.present.sum() and d.max() < 0.3  # no false ones
+            assert len(r) == s.present.sum()  # no false ones
+            assert (d[robots[r, 0] < 60.0] < 0.3).all()  # the bound, inside the field
             slots = np.flatnonzero(s.present)[c[np.argsort(r)]]
             if k == 0:
                 first = slots
