@@ -1255,6 +1255,11 @@ def _fit_jacobian(template, u, v, inside_w, window):
     return out
 
 
+_EYE5_1E9 = 1e-9 * np.eye(5)  # the fit's normal equations' regularisation
+_STEP_LO = np.array([-1.5, -1.5, -0.4])  # the largest step of a fit's iteration: du, dv px, dtheta rad
+_STEP_HI = -_STEP_LO
+
+
 class _TemplateFit:
     """Gauss-Newton fit of a robot template (in the robot's frame: cap along +u) to every
     candidate at once: centre, cap angle, contrast and offset; robust to neighbours' pixels."""
@@ -1269,6 +1274,10 @@ class _TemplateFit:
         # the template's terms of the normal equations: shared while the template is the generic one
         self._jac = grid[7] if template is None or template is grid[6] else _fit_jacobian(
             self.template, self.u, self.v, self._in, self.window)
+        win, jj = self._jac[3], self._jac[2]
+        self._win_sum = win.sum()
+        # the normal matrix of a fit's first step (the window's weights alone, amplitude 1)
+        self._normal0 = (win @ jj).astype(np.float64).reshape(5, 5) + _EYE5_1E9
         self._own = np.zeros(0)  # amplitudes of the robots whose own template is put back (deblended)
         self._own_pose = None  # where those templates were, (c (K, 2), angle (K,)), if not the start
 
@@ -1284,24 +1293,38 @@ class _TemplateFit:
     def _own_at(self, c, angle, c0, a0, own) -> np.ndarray:
         """(K, M) the robot's removed template (placed at c0, a0) as seen from the grid at c,
         angle."""
-        ca, sa = np.cos(angle)[:, None], np.sin(angle)[:, None]
-        x = c[:, 0, None] + self.uf * ca - self.vf * sa - c0[:, 0, None]
-        y = c[:, 1, None] + self.uf * sa + self.vf * ca - c0[:, 1, None]
-        cb, sb = np.cos(a0)[:, None], np.sin(a0)[:, None]
-        tu = (x * cb + y * sb + self.pad).astype(np.float32)
-        tv = (-x * sb + y * cb + self.pad).astype(np.float32)
+        # the grid's pixels in the template's frame: its centre there, plus the grid turned by
+        # the angle between the two
+        cb, sb = np.cos(a0), np.sin(a0)
+        ex, ey = c[:, 0] - c0[:, 0], c[:, 1] - c0[:, 1]
+        eu = (ex * cb + ey * sb + self.pad).astype(np.float32)[:, None]
+        ev = (ey * cb - ex * sb + self.pad).astype(np.float32)[:, None]
+        da = angle - a0
+        cd, sd = np.cos(da).astype(np.float32)[:, None], np.sin(da).astype(np.float32)[:, None]
+        tu = self.uf * cd
+        tu -= self.vf * sd
+        tu += eu
+        tv = self.uf * sd
+        tv += self.vf * cd
+        tv += ev
         t = cv2.remap(self.template, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         # the rendered sprite was cut by the window around its rounded centre: close enough here
-        return t * own[:, None].astype(np.float32)
+        t *= own.astype(np.float32)[:, None]
+        return t
 
     def _minus_partners(self, s, c, angle, amp, partners) -> np.ndarray:
         """(K, M) samples s minus every robot's partners' templates seen from its grid."""
+        has = [np.flatnonzero(col >= 0) for col in partners.T]  # over the partner columns, two at most
+        rows = np.concatenate(has)
         s = s.copy()
-        for col in partners.T:  # over the partner columns, two at most
-            has = np.flatnonzero(col >= 0)
-            if len(has):
-                p = col[has]
-                s[has] -= self._own_at(c[has], angle[has], c[p], angle[p], amp[p])
+        if len(rows) == 0:
+            return s
+        p = np.concatenate([col[h] for col, h in zip(partners.T, has)])
+        t = self._own_at(c[rows], angle[rows], c[p], angle[p], amp[p])  # all the columns at once
+        at = 0
+        for h in has:  # the columns in turn: a row is in each at most once
+            s[h] -= t[at:at + len(h)]
+            at += len(h)
         return s
 
     def subtract(self, img: np.ndarray, c: np.ndarray, angle: np.ndarray, amp: np.ndarray,
@@ -1365,15 +1388,16 @@ class _TemplateFit:
         with each one: every step fits a robot on the frame minus its partners' current templates
         (a joint least-squares fit of the group, iterated)."""
         t, j, jj, win, m, tv_ = self._jac
-        c = c.astype(np.float64).copy()
-        angle = angle.astype(np.float64).copy()
+        c = c.astype(np.float64)  # (copies)
+        angle = angle.astype(np.float64)
         k = len(c)
         amp = np.ones(k)
-        robust = np.ones((k, t.size), np.float32)
         tf = t
         own = self._own.copy() if add_own else None
         c0, a0 = (c.copy(), angle.copy()) if self._own_pose is None or not add_own else (
             np.asarray(self._own_pose[0], np.float64), np.asarray(self._own_pose[1], np.float64))
+        scale_d = np.ones((k, 5))  # the Jacobian's amplitude factors [1, 1, amp, amp, amp]
+        w = None  # the window's weights times the robust ones (K, M); None: the window's alone
         for it in range(iterations):
             s = self._sample(c, angle) if it > 0 or sample is None else sample
             if own is not None:  # the robot's own template was taken out with the others: put it back
@@ -1381,23 +1405,32 @@ class _TemplateFit:
             if partners is not None:
                 s = self._minus_partners(s, c, angle, amp, partners)
             sf = s
-            w = win[None, :] * robust
-            d = np.stack([np.ones(k), np.ones(k), amp, amp, amp], -1)  # (K, 5)
-            a_mat = (w @ jj).astype(np.float64).reshape(k, 5, 5) * d[:, :, None] * d[:, None, :] + 1e-9 * np.eye(5)
-            rhs = ((w * sf) @ j).astype(np.float64) * d
-            sol = np.linalg.solve(a_mat, rhs[..., None])[..., 0]
+            if w is None:  # the first step: every robot has the same normal matrix (amplitude 1)
+                rhs = ((sf * win) @ j).astype(np.float64)
+                sol = np.linalg.solve(self._normal0, rhs.T).T
+            else:
+                a_mat = (w @ jj).astype(np.float64).reshape(k, 5, 5)
+                a_mat *= scale_d[:, :, None]
+                a_mat *= scale_d[:, None, :]
+                a_mat += _EYE5_1E9
+                rhs = ((w * sf) @ j).astype(np.float64)
+                rhs *= scale_d
+                sol = np.linalg.solve(a_mat, rhs[..., None])[..., 0]
             amp, off = sol[:, 0], sol[:, 1]
-            du = np.clip(sol[:, 2], -1.5, 1.5)
-            dv_ = np.clip(sol[:, 3], -1.5, 1.5)
-            dth = np.clip(sol[:, 4], -0.4, 0.4)
+            steps = np.clip(sol[:, 2:], _STEP_LO, _STEP_HI)  # du, dv (px), dtheta (rad)
             ca, sa = np.cos(angle), np.sin(angle)
-            c[:, 0] += du * ca - dv_ * sa
-            c[:, 1] += du * sa + dv_ * ca
-            angle += dth
-            res = sf - (amp.astype(np.float32)[:, None] * tf[None, :] + off.astype(np.float32)[:, None])
-            scale = 1.25 * (np.abs(res) @ win) / win.sum() + np.float32(1e-6)  # ~ the residual's sigma
+            c[:, 0] += steps[:, 0] * ca - steps[:, 1] * sa
+            c[:, 1] += steps[:, 0] * sa + steps[:, 1] * ca
+            angle += steps[:, 2]
+            res = amp.astype(np.float32)[:, None] * tf[None, :]
+            res += off.astype(np.float32)[:, None]
+            np.subtract(sf, res, out=res)
+            scale = 1.25 * (np.abs(res) @ win) / self._win_sum + np.float32(1e-6)  # ~ the residual's sigma
             res *= (0.5 / scale)[:, None]
-            robust = 1.0 / (1.0 + res * res)
+            np.multiply(res, res, out=res)
+            res += np.float32(1.0)
+            w = np.divide(win, res, out=res)  # the window's weights times 1 / (1 + (res / 2 sigma)^2)
+            scale_d[:, 2:] = amp[:, None]
         s = self._sample(c, angle)
         if own is not None:
             s = s + self._own_at(c, angle, c0, a0, own)
