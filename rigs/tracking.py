@@ -184,13 +184,14 @@ def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
     basis = _poly_basis(h, w, gh, gw, deg)
     keep = np.ones(len(low), bool)
     coef = None
+    floor = 1e-9 * abs(np.median(low))  # the residuals' spread is never taken below this
     for _ in range(4):
         if keep.sum() < basis.shape[1] + 2:
             break
         bk = basis[keep]
         coef = np.linalg.solve(bk.T @ bk + 1e-9 * np.eye(basis.shape[1]), bk.T @ low[keep])
         res = low - basis @ coef
-        mad = np.median(np.abs(res[keep])) * 1.4826 + 1e-9 * abs(np.median(low))
+        mad = np.median(np.abs(res[keep])) * 1.4826 + floor
         new_keep = np.abs(res) < 3.0 * mad
         if np.array_equal(new_keep, keep):
             break  # the same blocks again: the same fit
@@ -259,12 +260,12 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     blur_msg = _blur_message(finder.blur_px, finder.blur, calibration.um_per_px)
     if blur_msg:
         messages.append(blur_msg)
-    dark = _dark_regions(dev, c_px, r_px, cfg, calibration)
+    dark = _dark_regions(dev, c_px, r_px, cfg, calibration, finder.half)
     if finder.blur and len(c_px):  # blurred crowds: robots the matched filter missed, off the rods
         more, more_q = finder.crowd_fits(c_px, lambda c: _off_rods(c, dark[0], r_px, cfg, calibration))
         if len(more):
             c_px, quality = np.concatenate([c_px, more]), np.concatenate([quality, more_q])
-            again = _dark_regions(dev, c_px, r_px, cfg, calibration)  # the rods with those left out
+            again = _dark_regions(dev, c_px, r_px, cfg, calibration, finder.half)  # the rods with those left out
             if len(again[0]) >= len(dark[0]):
                 dark = again
     rods_px, rod_q, bubbles, rod_msgs, bubble_msgs = dark
@@ -552,13 +553,15 @@ class _RobotFinder:
         # ``residual`` is a buffer of the frame's shape with the same patches copied in
         self.residual = residual
         self.blur_px = math.nan  # the blur :meth:`find` read on the frame's robots, px
+        self.half: np.ndarray | None = None  # the half-resolution frame :meth:`find` searched
 
-    def candidates_mf(self, img: np.ndarray) -> np.ndarray:
+    def candidates_mf(self, img: np.ndarray, half: np.ndarray | None = None) -> np.ndarray:
         """(C, 2) x_px, y_px of peaks of a steerable matched filter on the half-resolution
         frame: the generic robot's rotation average plus its first angular harmonic, so the
         best-orienting score costs three correlations."""
         h, w = img.shape
-        half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        if half is None:
+            half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
         k0, kc, ks, ideal = _steerable_kernels(0.5 * self.r, 0.5 * self.blur)
         c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
         cc = cv2.filter2D(half, -1, kc, borderType=cv2.BORDER_REPLICATE)
@@ -598,7 +601,9 @@ class _RobotFinder:
         """A search of the whole frame -> (K, 3) x_px, y_px, heading angle in the image (rad);
         (K,) quality."""
         cfg, r = self.cfg, self.r
-        cand = self.candidates_mf(self.dev)
+        h, w = self.dev.shape
+        self.half = cv2.resize(self.dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)  # (kept for the rods)
+        cand = self.candidates_mf(self.dev, self.half)
         if len(cand) == 0:
             return np.zeros((0, 3)), np.zeros(0)
         support = self._support()
@@ -1531,18 +1536,20 @@ def _stamp(img: np.ndarray, centres: np.ndarray, radius: int, value: int) -> Non
     img[ys[ok], xs[ok]] = value
 
 
-def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
+def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration, half=None):
     """Rods and large dark blobs -> (rods (R, 3) x_px, y_px, phi_px; quality (R,);
-    bubble boxes [(x0, y0, x1, y1) px]; messages; the messages about bubbles)."""
+    bubble boxes [(x0, y0, x1, y1) px]; messages; the messages about bubbles). ``half``: dev at
+    half resolution (cv2.INTER_AREA), if at hand."""
     h, w = dev.shape
-    half = cv2.resize(dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    if half is None:
+        half = cv2.resize(dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
     mask = (half < -cfg.rod_threshold).astype(np.uint8)
     k = max(3, int(round(0.3 * cfg.rod_width_um / cal.um_per_px)) | 1)  # half-res px, < the rod's width
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    robot_mask = np.zeros((h, w), np.uint8)
-    # erase the robots' discs (caps are dark too); mark them at full resolution
+    robot_mask = None  # the robots' discs at full resolution, marked around each rod (below)
+    stamped = np.zeros(len(robots_px), bool)
+    # erase the robots' discs (caps are dark too)
     _stamp(mask, np.rint(robots_px[:, :2] / 2 - 0.25).astype(np.int64), int(math.ceil((r_px + 1.5) / 2)), 0)
-    _stamp(robot_mask, np.rint(robots_px[:, :2]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
     # Grana's block-based labelling: the same labels as the default, its statistics ~3x faster
     n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
     s = cal.um_per_px
@@ -1567,6 +1574,14 @@ def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
             cx = 2 * (x0 + m["m10"] / m["m00"]) + 0.5
             cy = 2 * (y0 + m["m01"] / m["m00"]) + 0.5
             phi = 0.5 * math.atan2(2 * mu11, mu20 - mu02)
+            if robot_mask is None:
+                robot_mask = np.zeros((h, w), np.uint8)
+            # the robots whose discs _refine_rod may read (its window along the rod, wherever it
+            # moves the rod to) and that are not marked yet
+            near = ~stamped & (np.hypot(robots_px[:, 0] - cx, robots_px[:, 1] - cy)
+                               < 0.75 * length_px + width_px + r_px + 10.0)
+            _stamp(robot_mask, np.rint(robots_px[near, :2]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
+            stamped |= near
             rod, q, _, _ = _refine_rod(dev, robot_mask, np.array([cx, cy, phi]), length_px, width_px)
             if touches:
                 q = min(q, 0.2)
