@@ -583,10 +583,11 @@ class _RobotFinder:
         self.peak_score = s0
         return np.stack([2.0 * (xs + np.clip(dx, -1, 1)) + 0.5, 2.0 * (ys + np.clip(dy, -1, 1)) + 0.5], -1)
 
-    def _patch(self, arr: np.ndarray, cint: np.ndarray) -> np.ndarray:
-        """(K, P, P) windows of arr around integer centres (edges replicated)."""
+    def _patch(self, arr: np.ndarray, cint: np.ndarray, pad: int | None = None) -> np.ndarray:
+        """(K, P, P) windows of arr around integer centres (edges replicated), P = 2 pad + 1
+        (default: the finder's pad)."""
         h, w = arr.shape
-        pad = self.pad
+        pad = self.pad if pad is None else pad
         x, y = cint[:, 0], cint[:, 1]
         inner = (x >= pad) & (x < w - pad) & (y >= pad) & (y < h - pad)
         if inner.all():  # windows wholly inside: read them through a strided view, no index arrays
@@ -1054,25 +1055,26 @@ class _RobotFinder:
         """The last candidates' peak strength, 1 = twice the score a candidate needs."""
         return self.peak_score / (2.0 * self.cfg.min_score)
 
-    def _cap_guess(self, img: np.ndarray, c: np.ndarray) -> np.ndarray:
+    def _inner_patch(self, img: np.ndarray, c: np.ndarray):
+        """The windows (K, P', P') of img around the robots at c (K, 2) px that the cap moment and
+        the body test read (the inner disc of radius r - 1 around any centre within half a pixel
+        of the window's middle), and their pixels' offsets px, py (K, P', P') from the centres."""
+        m = min(self.pad, int(math.ceil(self.r - 0.5)))
         cint = np.rint(c).astype(np.int64)
-        off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
-        dv = self._patch(img, cint)
+        off = np.arange(-m, m + 1, dtype=np.float32)
+        dv = self._patch(img, cint, m)
         px = off[None, None, :] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]
         py = off[None, :, None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
-        mx, my, _ = _cap_moment(dv, px, py, self.r)
+        return dv, px, py
+
+    def _cap_guess(self, img: np.ndarray, c: np.ndarray) -> np.ndarray:
+        mx, my, _ = _cap_moment(*self._inner_patch(img, c), self.r)
         return np.arctan2(my, mx)
 
     def _contrasts(self, c_fit, cap_fit) -> tuple[np.ndarray, np.ndarray]:
         """(K,) cap contrast and (K,) body brightness of robots at c_fit (K, 2) px with cap
         angles (K,) on the frame (see ``min_cap_contrast``, ``min_body_contrast``)."""
-        r = self.r
-        cint = np.rint(c_fit).astype(np.int64)
-        off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
-        dv = self._patch(self.dev, cint)
-        px = off[None, None, :] + (cint[:, 0] - c_fit[:, 0]).astype(np.float32)[:, None, None]
-        py = off[None, :, None] + (cint[:, 1] - c_fit[:, 1]).astype(np.float32)[:, None, None]
-        return _contrast_body(dv, px, py, cap_fit, r)
+        return _contrast_body(*self._inner_patch(self.dev, c_fit), cap_fit, self.r)
 
     def _accept(self, c_fit, cap_fit, amp, ncc, cand, support, max_move: float | None = None):
         """Which fitted candidates are robots, and their quality in [0, 1]; a fit that moved
@@ -1157,12 +1159,13 @@ _OUTLINE = 1.2  # matched-filter peaks this close to a robot's centre (radii) ar
 def _contrast_body(dv, px, py, cap, r):
     """(K,) cap contrast and (K,) body brightness of the patches dv (K, P, P) (I / I0 - 1) whose
     pixels lie at px, py (K, P, P) px from the robots' centres, cap angles cap (K,)."""
-    mx, my, _ = _cap_moment(dv, px, py, r)
+    dist = np.sqrt(px * px + py * py)
+    mx, my, _ = _cap_moment(dv, px, py, r, dist)
     # first moment of a half-disc split: (contrast / 2) * 4 (r - 1) / (3 pi)
     contrast = np.hypot(mx, my) / (2.0 * (r - 1.0) / (3.0 * math.pi))
-    ux, uy = np.cos(cap)[:, None, None], np.sin(cap)[:, None, None]
+    ux, uy = np.cos(cap).astype(np.float32)[:, None, None], np.sin(cap).astype(np.float32)[:, None, None]
     # the uncapped half's brightness, inside the refraction ring and off the terminator
-    core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
+    core = np.clip(np.float32(r - 2.5) - dist, 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
     body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
     return contrast, body
 
@@ -1448,10 +1451,11 @@ class _TemplateFit:
         return c, angle, amp, ncc
 
 
-def _cap_moment(dv, px, py, r):
+def _cap_moment(dv, px, py, r, dist=None):
     """First moment (K,), (K,) of the darkness -dv over the inner disc (radius r - 1, clear of
-    neighbours' edges) about the centre, and that disc's weights (K, P, P)."""
-    disc = np.clip(r - 1.0 - np.sqrt(px * px + py * py), 0.0, 1.0)
+    neighbours' edges) about the centre, and that disc's weights (K, P, P). ``dist``: the
+    pixels' distances from the centre, if at hand."""
+    disc = np.clip(np.float32(r - 1.0) - (np.sqrt(px * px + py * py) if dist is None else dist), 0.0, 1.0)
     area = disc.sum(axis=(1, 2))
     wd = disc * dv
     return -(wd * px).sum(axis=(1, 2)) / area, -(wd * py).sum(axis=(1, 2)) / area, disc
