@@ -1287,15 +1287,23 @@ class _TemplateFit:
         # the normal matrix of a fit's first step (the window's weights alone, amplitude 1)
         self._normal0 = (win @ jj).astype(np.float64).reshape(5, 5) + _EYE5_1E9
         self._own = np.zeros(0)  # amplitudes of the robots whose own template is put back (deblended)
+        self._uv1: np.ndarray | None = None  # (3, M) 1, u, v at the window's pixels (see _maps)
         self._own_pose = None  # where those templates were, (c (K, 2), angle (K,)), if not the start
+
+    def _maps(self, x, y, ca, sa) -> tuple[np.ndarray, np.ndarray]:
+        """(K, M) float32 x + u ca - v sa, y + u sa + v ca at the window's pixels (u, v): the grid
+        turned by an angle (cos ca, sin sa (K,)) and placed at (x, y) (K,), in one product."""
+        if self._uv1 is None:
+            self._uv1 = np.stack([np.ones_like(self.uf), self.uf, self.vf])  # (3, M)
+        a = np.empty((2, len(x), 3), np.float32)
+        a[0, :, 0], a[0, :, 1], a[0, :, 2] = x, ca, -sa
+        a[1, :, 0], a[1, :, 1], a[1, :, 2] = y, sa, ca
+        m = a @ self._uv1
+        return m[0], m[1]
 
     def _sample(self, c: np.ndarray, angle: np.ndarray) -> np.ndarray:
         """(K, M) the frame at the window's pixels of every robot's rotated grid."""
-        ca = np.cos(angle).astype(np.float32)[:, None]
-        sa = np.sin(angle).astype(np.float32)[:, None]
-        cf = c.astype(np.float32)
-        mx = cf[:, 0, None] + self.uf * ca - self.vf * sa
-        my = cf[:, 1, None] + self.uf * sa + self.vf * ca
+        mx, my = self._maps(c[:, 0], c[:, 1], np.cos(angle), np.sin(angle))
         return cv2.remap(self.dev, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def _own_at(self, c, angle, c0, a0, own) -> np.ndarray:
@@ -1305,16 +1313,8 @@ class _TemplateFit:
         # the angle between the two
         cb, sb = np.cos(a0), np.sin(a0)
         ex, ey = c[:, 0] - c0[:, 0], c[:, 1] - c0[:, 1]
-        eu = (ex * cb + ey * sb + self.pad).astype(np.float32)[:, None]
-        ev = (ey * cb - ex * sb + self.pad).astype(np.float32)[:, None]
         da = angle - a0
-        cd, sd = np.cos(da).astype(np.float32)[:, None], np.sin(da).astype(np.float32)[:, None]
-        tu = self.uf * cd
-        tu -= self.vf * sd
-        tu += eu
-        tv = self.uf * sd
-        tv += self.vf * cd
-        tv += ev
+        tu, tv = self._maps(ex * cb + ey * sb + self.pad, ey * cb - ex * sb + self.pad, np.cos(da), np.sin(da))
         t = cv2.remap(self.template, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         # the rendered sprite was cut by the window around its rounded centre: close enough here
         t *= own.astype(np.float32)[:, None]
@@ -1425,7 +1425,7 @@ class _TemplateFit:
                 rhs *= scale_d
                 sol = np.linalg.solve(a_mat, rhs[..., None])[..., 0]
             amp, off = sol[:, 0], sol[:, 1]
-            steps = np.clip(sol[:, 2:], _STEP_LO, _STEP_HI)  # du, dv (px), dtheta (rad)
+            steps = np.minimum(np.maximum(sol[:, 2:], _STEP_LO), _STEP_HI)  # du, dv (px), dtheta (rad)
             ca, sa = np.cos(angle), np.sin(angle)
             c[:, 0] += steps[:, 0] * ca - steps[:, 1] * sa
             c[:, 1] += steps[:, 0] * sa + steps[:, 1] * ca
