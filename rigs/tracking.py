@@ -173,6 +173,15 @@ def _poly_basis(h: int, w: int, gh: int, gw: int, deg: int) -> np.ndarray:
     return basis
 
 
+@functools.lru_cache(maxsize=8)
+def _poly_gram(h: int, w: int, gh: int, gw: int, deg: int) -> np.ndarray:
+    """(terms, terms) the Gram matrix of :func:`_poly_basis` over all the blocks, regularised."""
+    basis = _poly_basis(h, w, gh, gw, deg)
+    gram = basis.T @ basis + 1e-9 * np.eye(basis.shape[1])
+    gram.setflags(write=False)
+    return gram
+
+
 def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
     """Smooth illumination (H, W) float32: a polynomial fitted to a block-averaged image with
     outlier rejection (robots and rods are the outliers). None when no fit is possible."""
@@ -185,11 +194,15 @@ def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
     keep = np.ones(len(low), bool)
     coef = None
     floor = 1e-9 * abs(np.median(low))  # the residuals' spread is never taken below this
+    # the normal equations of the blocks kept: those of all the blocks minus the outliers' few
+    gram = _poly_gram(h, w, gh, gw, deg)
+    rhs_all = basis.T @ low
     for _ in range(4):
         if keep.sum() < basis.shape[1] + 2:
             break
-        bk = basis[keep]
-        coef = np.linalg.solve(bk.T @ bk + 1e-9 * np.eye(basis.shape[1]), bk.T @ low[keep])
+        out = np.flatnonzero(~keep)
+        bo = basis[out]
+        coef = np.linalg.solve(gram - bo.T @ bo, rhs_all - bo.T @ low[out])
         res = low - basis @ coef
         mad = np.median(np.abs(res[keep])) * 1.4826 + floor
         new_keep = np.abs(res) < 3.0 * mad
