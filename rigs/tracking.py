@@ -473,6 +473,12 @@ def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemo
     x0, x1 = np.clip(cint[:, 0] - reach, 0, w), np.clip(cint[:, 0] + reach + 1, 0, w)
     y0, y1 = np.clip(cint[:, 1] - reach, 0, h), np.clip(cint[:, 1] + reach + 1, 0, h)
     inv_gain = 1.0 / gain
+    if float(np.maximum(x1 - x0, 0) @ np.maximum(y1 - y0, 0)) > 0.4 * h * w:
+        # patches covering much of the frame (many robots): the whole frame at once is cheaper
+        cv2.divide(img, mem.bg, dst=dev, scale=inv_gain, dtype=cv2.CV_32F)
+        cv2.subtract(dev, 1.0, dst=dev)
+        np.copyto(residual, dev)
+        x0 = x1  # (no patches left to do)
     for xa, xb, ya, yb in zip(x0.tolist(), x1.tolist(), y0.tolist(), y1.tolist()):  # over robots
         if xa < xb and ya < yb:
             d = dev[ya:yb, xa:xb]  # written in place (a view of the buffer)
