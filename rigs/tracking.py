@@ -747,15 +747,18 @@ class _RobotFinder:
         cell = np.rint((c - 0.5) / 2.0).astype(np.int64) - n // 2  # the patch's corner
         hh, ww = h // 2, w // 2
         x, y = cell[:, 0], cell[:, 1]
-        if ((x >= 0) & (x <= ww - n) & (y >= 0) & (y <= hh - n)).all():
-            # the half-resolution patches (2 x 2 means, as cv2.INTER_AREA) from the frame's own
-            full = np.lib.stride_tricks.sliding_window_view(img, (2 * n, 2 * n))[2 * y, 2 * x]
-            patch = full.reshape(len(c), n, 2, n, 2).mean(axis=(2, 4), dtype=np.float32)
-        else:  # next to the frame's edge: the cells clamped to it, as the half-resolution frame's edge
+        # the half-resolution patches (2 x 2 means, as cv2.INTER_AREA) from the frame's own
+        inner = (x >= 0) & (x <= ww - n) & (y >= 0) & (y <= hh - n)
+        patch = np.empty((len(c), n, n), np.float32)
+        if inner.any():  # patches wholly inside: through a strided view
+            full = np.lib.stride_tricks.sliding_window_view(img, (2 * n, 2 * n))[2 * y[inner], 2 * x[inner]]
+            patch[inner] = np.float32(0.25) * (full[:, 0::2, 0::2] + full[:, 1::2, 0::2] + full[:, 0::2, 1::2]
+                                               + full[:, 1::2, 1::2])
+        if not inner.all():  # next to the frame's edge: the cells clamped to it, as the half-resolution frame's edge
             off = np.arange(n)
-            iy = (2 * np.clip(y[:, None] + off, 0, hh - 1))[:, :, None]
-            ix = (2 * np.clip(x[:, None] + off, 0, ww - 1))[:, None, :]
-            patch = np.float32(0.25) * (img[iy, ix] + img[iy + 1, ix] + img[iy, ix + 1] + img[iy + 1, ix + 1])
+            iy = (2 * np.clip(y[~inner, None] + off, 0, hh - 1))[:, :, None]
+            ix = (2 * np.clip(x[~inner, None] + off, 0, ww - 1))[:, None, :]
+            patch[~inner] = np.float32(0.25) * (img[iy, ix] + img[iy + 1, ix] + img[iy, ix + 1] + img[iy + 1, ix + 1])
         resp = (patch.reshape(len(c), n * n) @ kernels).reshape(len(c), 3, 9)  # (K, kernel, cell)
         best = (resp[:, 0] + np.hypot(resp[:, 1], resp[:, 2])).max(axis=1)  # the score's best cell
         return best.astype(np.float64) / (2.0 * self.cfg.min_score)
