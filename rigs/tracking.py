@@ -1835,7 +1835,12 @@ class Tracker:
         slots = np.flatnonzero(self._assigned)
         used = np.zeros(len(xy), bool)
         if len(slots) and len(xy):
-            d = np.sqrt(((self._pos[slots, None, :2] - xy[None, :, :]) ** 2).sum(-1))
+            dx = self._pos[slots, 0, None] - xy[None, :, 0]
+            dy = self._pos[slots, 1, None] - xy[None, :, 1]
+            dx *= dx
+            dy *= dy
+            dx += dy
+            d = np.sqrt(dx, out=dx)  # (slots, detections) um
             reach = self.max_step_um * (self._missed[slots] + 1.0)
             big = 1e6
             cost = np.where(d <= reach[:, None], d, big)
@@ -1843,9 +1848,9 @@ class Tracker:
             ok = cost[rows, cols] < big
             rows, cols = rows[ok], cols[ok]
             self._flag_ambiguous(d, reach, rows, cols, slots, events, t_s, quality, det)
-            for r, c in zip(slots[rows], cols):
-                if self._missed[r] > 0:
-                    events.append(TrackEvent("found", int(r), float(t_s), tuple(map(float, xy[c]))))
+            back = self._missed[slots[rows]] > 0
+            for r, c in zip(slots[rows][back].tolist(), cols[back].tolist()):  # over the robots found again, few
+                events.append(TrackEvent("found", int(r), float(t_s), tuple(map(float, xy[c]))))
             s = slots[rows]
             self._pos[s] = det.robots_um[cols]
             self._missed[s] = 0
