@@ -1267,10 +1267,11 @@ def _fit_grid(r: float, pad: int, blur: float = 0.0):
 
 
 def _fit_jacobian(template, u, v, inside_w, window):
-    """(t, j, jj, win, ncc_mask, tc) of a (P, P) template at the window's M pixels: the template
-    t (M,), the Jacobian columns j (M, 5) [T, 1, -T_u, -T_v, dT/dtheta] (the amplitude factors are
-    pulled out), their products jj (M, 25), the window's weights win (M,), the pixels the
-    normalised correlation uses (M,) bool and the template there minus its mean."""
+    """(t, j, jj, win, ncc_mask, tc, normal0_inv) of a (P, P) template at the window's M pixels:
+    the template t (M,), the Jacobian columns j (M, 5) [T, 1, -T_u, -T_v, dT/dtheta] (the
+    amplitude factors are pulled out), their products jj (M, 25), the window's weights win (M,),
+    the pixels the normalised correlation uses (M,) bool, the template there minus its mean, and
+    the inverse (5, 5) of the normal matrix of a fit's first step (the window's weights, amplitude 1)."""
     tv2, tu2 = np.gradient(template)
     rot = (v * tu2 - u * tv2).reshape(-1)[inside_w]  # d T / d theta for a rotation of the grid
     t, tu, tv = (a.reshape(-1)[inside_w] for a in (template, tu2, tv2))
@@ -1279,7 +1280,9 @@ def _fit_jacobian(template, u, v, inside_w, window):
     win = window.reshape(-1)[inside_w].astype(np.float32)
     m = win > 0.5
     tc = t[m] - t[m].mean()
-    out = (t, j, jj, win, m, tc)
+    # the inverse normal matrix of a fit's first step (the window's weights alone, amplitude 1)
+    normal0_inv = np.linalg.inv((win @ jj).astype(np.float64).reshape(5, 5) + _EYE5_1E9)
+    out = (t, j, jj, win, m, tc, normal0_inv)
     for arr in out:
         arr.setflags(write=False)
     return out
@@ -1304,10 +1307,7 @@ class _TemplateFit:
         # the template's terms of the normal equations: shared while the template is the generic one
         self._jac = grid[7] if template is None or template is grid[6] else _fit_jacobian(
             self.template, self.u, self.v, self._in, self.window)
-        win, jj = self._jac[3], self._jac[2]
-        self._win_sum = win.sum()
-        # the normal matrix of a fit's first step (the window's weights alone, amplitude 1)
-        self._normal0 = (win @ jj).astype(np.float64).reshape(5, 5) + _EYE5_1E9
+        self._win_sum = self._jac[3].sum()
         self._own = np.zeros(0)  # amplitudes of the robots whose own template is put back (deblended)
         self._uv1: np.ndarray | None = None  # (3, M) 1, u, v at the window's pixels (see _maps)
         self._own_pose = None  # where those templates were, (c (K, 2), angle (K,)), if not the start
@@ -1417,7 +1417,7 @@ class _TemplateFit:
         ``partners`` (K, P) int: indices (in this batch, -1 for none) of robots fitted jointly
         with each one: every step fits a robot on the frame minus its partners' current templates
         (a joint least-squares fit of the group, iterated)."""
-        t, j, jj, win, m, tv_ = self._jac
+        t, j, jj, win, m, tv_, normal0_inv = self._jac
         c = c.astype(np.float64)  # (copies)
         angle = angle.astype(np.float64)
         k = len(c)
@@ -1437,7 +1437,7 @@ class _TemplateFit:
             sf = s
             if w is None:  # the first step: every robot has the same normal matrix (amplitude 1)
                 rhs = ((sf * win) @ j).astype(np.float64)
-                sol = np.linalg.solve(self._normal0, rhs.T).T
+                sol = rhs @ normal0_inv.T
             else:
                 a_mat = (w @ jj).astype(np.float64).reshape(k, 5, 5)
                 a_mat *= scale_d[:, :, None]
