@@ -610,7 +610,7 @@ class _RobotFinder:
         x, y = cint[:, 0], cint[:, 1]
         inner = (x >= pad) & (x < w - pad) & (y >= pad) & (y < h - pad)
         if inner.all():  # windows wholly inside: read them through a strided view, no index arrays
-            return np.lib.stride_tricks.sliding_window_view(arr, (2 * pad + 1, 2 * pad + 1))[y - pad, x - pad]
+            return _windows(arr, 2 * pad + 1)[y - pad, x - pad]
         off = np.arange(-pad, pad + 1)
         rows = np.clip(cint[:, 1, None, None] + off[None, :, None], 0, h - 1)
         cols = np.clip(cint[:, 0, None, None] + off[None, None, :], 0, w - 1)
@@ -751,7 +751,7 @@ class _RobotFinder:
         inner = (x >= 0) & (x <= ww - n) & (y >= 0) & (y <= hh - n)
         patch = np.empty((len(c), n, n), np.float32)
         if inner.any():  # patches wholly inside: through a strided view
-            full = np.lib.stride_tricks.sliding_window_view(img, (2 * n, 2 * n))[2 * y[inner], 2 * x[inner]]
+            full = _windows(img, 2 * n)[2 * y[inner], 2 * x[inner]]
             patch[inner] = np.float32(0.25) * (full[:, 0::2, 0::2] + full[:, 1::2, 0::2] + full[:, 0::2, 1::2]
                                                + full[:, 1::2, 1::2])
         if not inner.all():  # next to the frame's edge: the cells clamped to it, as the half-resolution frame's edge
@@ -1481,6 +1481,13 @@ def _cap_moment(dv, px, py, r, dist=None):
     area = disc.sum(axis=(1, 2))
     wd = disc * dv
     return -(wd * px).sum(axis=(1, 2)) / area, -(wd * py).sum(axis=(1, 2)) / area, disc
+
+
+def _windows(arr: np.ndarray, n: int) -> np.ndarray:
+    """(H - n + 1, W - n + 1, n, n) read-only view of every n x n window of arr (H, W), as
+    np.lib.stride_tricks.sliding_window_view gives it, without its checks."""
+    h, w = arr.shape
+    return np.lib.stride_tricks.as_strided(arr, (h - n + 1, w - n + 1, n, n), arr.strides * 2, writeable=False)
 
 
 def _strongest(xy: np.ndarray, score: np.ndarray, min_dist: float) -> np.ndarray:
