@@ -1226,10 +1226,10 @@ def _blur_expectation(r: float, pad: int, blur: float) -> tuple[float, float]:
 
 def _isolated(c: np.ndarray, dist: float) -> np.ndarray:
     """(K,) bool: no other point within dist."""
-    if len(c) < 2:
-        return np.ones(len(c), bool)
-    d, _ = cKDTree(c).query(c, k=2)
-    return d[:, 1] > dist
+    alone = np.ones(len(c), bool)
+    if len(c) >= 2:
+        alone[cKDTree(c).query_pairs(dist, output_type="ndarray").ravel()] = False
+    return alone
 
 
 @functools.lru_cache(maxsize=32)
