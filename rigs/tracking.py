@@ -1023,12 +1023,14 @@ class _RobotFinder:
             return none
         # groups of at most three, the closest pairs joined first (a chain along a packed row
         # splits into its tightest pairs and triples)
-        group = np.arange(len(cand))
         d = np.hypot(*(cand[pairs[:, 0]] - cand[pairs[:, 1]]).T)
-        for i, j in pairs[np.argsort(d, kind="stable")]:  # over close pairs of failed candidates, few
+        group, count = list(range(len(cand))), [1] * len(cand)  # each candidate's group, each group's size
+        for i, j in pairs[np.argsort(d, kind="stable")].tolist():  # over close pairs of failed candidates, few
             gi, gj = group[i], group[j]
-            if gi != gj and np.count_nonzero(group == gi) + np.count_nonzero(group == gj) <= 3:
-                group[group == gj] = gi
+            if gi != gj and count[gi] + count[gj] <= 3:
+                group = [gi if g == gj else g for g in group]
+                count[gi], count[gj] = count[gi] + count[gj], 0
+        group = np.array(group)
         labels, size = np.unique(group, return_counts=True)
         members = [np.flatnonzero(group == g) for g in labels[size >= 2]]
         if not members:
