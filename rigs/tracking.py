@@ -581,8 +581,14 @@ class _RobotFinder:
         h, w = img.shape
         if half is None:
             half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-        k0, kc, ks, ideal = _steerable_kernels(0.5 * self.r, 0.5 * self.blur)
-        c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
+        k0, kc, ks, ideal, raw0, mean0 = _steerable_kernels(0.5 * self.r, 0.5 * self.blur)
+        if np.count_nonzero(raw0) < 0.5 * raw0.size:
+            # the zero-mean kernel's correlation as the raw kernel's (its zeros skipped: cheaper)
+            # minus the mean times the box sum
+            box = cv2.boxFilter(half, -1, k0.shape[::-1], normalize=False, borderType=cv2.BORDER_REPLICATE)
+            c0 = cv2.scaleAdd(box, -mean0, cv2.filter2D(half, -1, raw0, borderType=cv2.BORDER_REPLICATE))
+        else:
+            c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
         cc = cv2.filter2D(half, -1, kc, borderType=cv2.BORDER_REPLICATE)
         cs = cv2.filter2D(half, -1, ks, borderType=cv2.BORDER_REPLICATE)
         score = (c0 + cv2.magnitude(cc, cs)) * np.float32(1.0 / ideal)
@@ -1126,8 +1132,9 @@ class _RobotFinder:
 def _steerable_kernels(r: float, blur: float = 0.0):
     """Correlation kernels (float32, odd size) of the generic robot of radius r px (blurred to
     a total blur of ``blur`` px when that exceeds the generic look's half pixel): its rotation
-    average (zero mean), its first angular harmonic (cos and sin parts), and the score an
-    ideal robot gets."""
+    average (zero mean), its first angular harmonic (cos and sin parts), the score an ideal
+    robot gets, and the rotation average before its mean was taken off (zero outside the disc:
+    a correlation skips zero coefficients) with that mean."""
     extra = math.sqrt(max(blur * blur - 0.25, 0.0)) if blur > 0.5 else 0.0  # beyond the generic look
     pad = int(math.ceil(r + 1.5 + 2.0 * extra))
     up = 4
@@ -1146,11 +1153,14 @@ def _steerable_kernels(r: float, blur: float = 0.0):
     else:
         blur_up = lambda a: a
     small = lambda a: cv2.resize(blur_up(a).astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
-    k0 = small(t0)
-    k0 -= k0.mean()
+    raw0 = small(t0)
+    mean0 = raw0.mean()
+    k0 = raw0 - mean0
     kc, ks = small(t1 * np.cos(phi)), small(t1 * np.sin(phi))
     ideal = float((k0 * k0).sum() + (kc * kc).sum())
-    return k0, kc, ks, ideal
+    for arr in (k0, kc, ks, raw0):
+        arr.setflags(write=False)
+    return k0, kc, ks, ideal, raw0, float(mean0)
 
 
 @functools.lru_cache(maxsize=8)
@@ -1158,7 +1168,7 @@ def _shifted_kernels(r: float, blur: float = 0.0) -> tuple[np.ndarray, int]:
     """((n * n, 27) float32, n): the steerable kernels of :func:`_steerable_kernels` (divided by
     the ideal score) placed at each cell of the 3 x 3 block in the middle of an (n, n) patch,
     columns ordered (kernel, cell): one product gives the three responses at the nine cells."""
-    k0, kc, ks, ideal = _steerable_kernels(r, blur)
+    k0, kc, ks, ideal = _steerable_kernels(r, blur)[:4]
     m = k0.shape[0]
     n = m + 2
     out = np.zeros((3, 9, n, n), np.float32)
