@@ -478,13 +478,13 @@ def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemo
         cv2.divide(img, mem.bg, dst=dev, scale=inv_gain, dtype=cv2.CV_32F)
         cv2.subtract(dev, 1.0, dst=dev)
         np.copyto(residual, dev)
-        x0 = x1  # (no patches left to do)
-    for xa, xb, ya, yb in zip(x0.tolist(), x1.tolist(), y0.tolist(), y1.tolist()):  # over robots
-        if xa < xb and ya < yb:
-            d = dev[ya:yb, xa:xb]  # written in place (a view of the buffer)
-            cv2.divide(img[ya:yb, xa:xb], mem.bg[ya:yb, xa:xb], dst=d, scale=inv_gain, dtype=cv2.CV_32F)
-            cv2.subtract(d, 1.0, dst=d)
-            residual[ya:yb, xa:xb] = d
+    else:
+        for xa, xb, ya, yb in zip(x0.tolist(), x1.tolist(), y0.tolist(), y1.tolist()):  # over robots
+            if xa < xb and ya < yb:
+                d = dev[ya:yb, xa:xb]  # written in place (a view of the buffer)
+                cv2.divide(img[ya:yb, xa:xb], mem.bg[ya:yb, xa:xb], dst=d, scale=inv_gain, dtype=cv2.CV_32F)
+                cv2.subtract(d, 1.0, dst=d)
+                residual[ya:yb, xa:xb] = d
     c_px, quality = finder.find_from(prior_px)
     # a robot partly outside the frame may have left it: it is lost, no search (one that comes
     # back is seen by the sparse check or found by the next search)
