@@ -544,7 +544,11 @@ def _refine_rod_local(img, bg, inv_gain, rod, robots_px, r_px, step_px, cfg: Tra
     cv2.subtract(dev, 1.0, dst=dev)
     mask = np.zeros(dev.shape, np.uint8)
     if len(robots_px):
-        _stamp(mask, np.rint(robots_px[:, :2] - [xa, ya]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
+        rad = int(math.ceil(r_px + 2.0))
+        cen = np.rint(robots_px[:, :2] - [xa, ya]).astype(np.int64)
+        near = ((cen[:, 0] >= -rad) & (cen[:, 0] < xb - xa + rad) & (cen[:, 1] >= -rad)
+                & (cen[:, 1] < yb - ya + rad))  # the discs that reach into the crop
+        _stamp(mask, cen[near], rad, 1)
     out, quality, darkness, settled = _refine_rod(dev, mask, np.array([x - xa, y - ya, phi]), length_px,
                                                   width_px, iterations=8)
     out[:2] += [xa, ya]
