@@ -430,7 +430,10 @@ def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemo
     quality. -> Detections (unwarned), or a str saying why the frame must be searched instead:
     a robot not found within a radius of where it was, a robot or rod whose quality dropped
     below ``min_quality``, a rod not found, dark pixels that nothing tracked explains (a
-    newcomer, a bubble), a changed illumination or frame format, a frame that may be unreadable."""
+    newcomer, a bubble), a changed illumination or frame format, a frame that may be unreadable.
+    A robot that was partly outside the frame (centre within a radius of its edge) may be
+    missing (it left: lost, no search), and the halving of its quality there does not count as
+    a drop (a search halves it too)."""
     if not isinstance(frame, np.ndarray) or frame.shape != mem.shape or frame.dtype != mem.dtype:
         return "the frame's shape or dtype changed"
     if frame.dtype.kind == "f":
@@ -1765,9 +1768,11 @@ class Tracker:
             a detection's quality drops below ``min_quality``, a rod is not seen where it was,
             the illumination changed, or a sparse check (every 4th pixel of every 4th row) sees
             dark pixels that no tracked robot, rod or dark spot of the last search explains (a
-            newcomer's cap, a bubble); and every frame is searched while a slot's robot is lost.
-            1: search every frame. A robot that comes into view is found at once if the sparse
-            check sees it, else within this many frames.
+            newcomer's cap, a bubble); and every frame is searched while a slot's robot is lost,
+            unless it was lost partly outside the frame (its centre within a radius of the edge:
+            it may have left; the sparse check and the next search see it come back, as they see
+            newcomers). 1: search every frame. A robot that comes into view is found at once if
+            the sparse check sees it, else within this many frames.
 
     After :meth:`detect` (or :meth:`update`), ``last_searched`` says whether the frame was
     searched as a whole and ``last_fallback`` why a frame meant to be fitted locally was
