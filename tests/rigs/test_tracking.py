@@ -3,6 +3,7 @@
 
 import warnings
 
+import cv2
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
@@ -545,6 +546,40 @@ def test_one_fit_across_two_touching_robots_is_split_in_two(seed, monkeypatch):
     monkeypatch.setattr(tracking._RobotFinder, "_split_merged", lambda self, fitter, *fits: fits[:4])
     merged = detect(frame, cal)
     assert len(_match(robots, merged.robots_um)[0]) < len(robots)  # without the split: one is missed
+
+
+@pytest.mark.parametrize("contiguous", [True, False])
+def test_templates_are_placed_as_a_loop_over_the_robots_would(contiguous):
+    """Placing many fitted templates at once (overlapping ones accumulate, windows cut at the
+    frame's edges) gives what subtracting them one robot at a time does."""
+    from swarm_rl.rigs import tracking
+    rng = np.random.default_rng(3)
+    h, w = 64, 80
+    img = rng.normal(size=(h, w)).astype(np.float32)
+    if not contiguous:
+        img = np.asfortranarray(img)
+    fitter = tracking._TemplateFit(img, 6.0, 8)
+    c = np.r_[rng.uniform(10, 50, (6, 2)), [[2.3, 30.0], [78.6, 5.2], [40.0, -3.0], [40.0, 63.4]]]
+    c[1] = c[0] + [7.0, 2.0]  # overlapping windows
+    angle, amp = rng.uniform(-np.pi, np.pi, len(c)), rng.uniform(0.5, 1.5, len(c))
+    expected = img.copy()
+    p = 2 * fitter.pad + 1
+    for i in range(len(c)):  # one robot at a time: its sprite on the whole window, cut at the edges
+        ci = np.rint(c[i]).astype(int)
+        dx = fitter.u + np.float32(ci[0] - c[i, 0])
+        dy = fitter.v + np.float32(ci[1] - c[i, 1])
+        ca, sa = np.float32(np.cos(angle[i])), np.float32(np.sin(angle[i]))
+        tu, tv = dx * ca + dy * sa + fitter.pad, -dx * sa + dy * ca + fitter.pad
+        sprite = cv2.remap(fitter.template, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                           borderValue=0.0) * np.float32(amp[i]) * fitter.window
+        x0, y0 = ci[0] - fitter.pad, ci[1] - fitter.pad
+        ax, ay, bx, by = max(x0, 0), max(y0, 0), min(x0 + p, w), min(y0 + p, h)
+        expected[ay:by, ax:bx] -= sprite[ay - y0:by - y0, ax - x0:bx - x0]
+    got = img.copy(order="K")
+    fitter.subtract(got, c, angle, amp)
+    assert got.flags.c_contiguous == contiguous
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)
+    assert np.abs(got - img).max() > 0.1  # the templates were placed
 
 
 # ------------------------------------------------------------------------------ defocus
