@@ -173,6 +173,15 @@ def _poly_basis(h: int, w: int, gh: int, gw: int, deg: int) -> np.ndarray:
     return basis
 
 
+@functools.lru_cache(maxsize=8)
+def _poly_gram(h: int, w: int, gh: int, gw: int, deg: int) -> np.ndarray:
+    """(terms, terms) the Gram matrix of :func:`_poly_basis` over all the blocks, regularised."""
+    basis = _poly_basis(h, w, gh, gw, deg)
+    gram = basis.T @ basis + 1e-9 * np.eye(basis.shape[1])
+    gram.setflags(write=False)
+    return gram
+
+
 def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
     """Smooth illumination (H, W) float32: a polynomial fitted to a block-averaged image with
     outlier rejection (robots and rods are the outliers). None when no fit is possible."""
@@ -184,13 +193,18 @@ def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
     basis = _poly_basis(h, w, gh, gw, deg)
     keep = np.ones(len(low), bool)
     coef = None
+    floor = 1e-9 * abs(np.median(low))  # the residuals' spread is never taken below this
+    # the normal equations of the blocks kept: those of all the blocks minus the outliers' few
+    gram = _poly_gram(h, w, gh, gw, deg)
+    rhs_all = basis.T @ low
     for _ in range(4):
         if keep.sum() < basis.shape[1] + 2:
             break
-        bk = basis[keep]
-        coef = np.linalg.solve(bk.T @ bk + 1e-9 * np.eye(basis.shape[1]), bk.T @ low[keep])
+        out = np.flatnonzero(~keep)
+        bo = basis[out]
+        coef = np.linalg.solve(gram - bo.T @ bo, rhs_all - bo.T @ low[out])
         res = low - basis @ coef
-        mad = np.median(np.abs(res[keep])) * 1.4826 + 1e-9 * abs(np.median(low))
+        mad = np.median(np.abs(res[keep])) * 1.4826 + floor
         new_keep = np.abs(res) < 3.0 * mad
         if np.array_equal(new_keep, keep):
             break  # the same blocks again: the same fit
@@ -259,12 +273,12 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     blur_msg = _blur_message(finder.blur_px, finder.blur, calibration.um_per_px)
     if blur_msg:
         messages.append(blur_msg)
-    dark = _dark_regions(dev, c_px, r_px, cfg, calibration)
+    dark = _dark_regions(dev, c_px, r_px, cfg, calibration, finder.half)
     if finder.blur and len(c_px):  # blurred crowds: robots the matched filter missed, off the rods
         more, more_q = finder.crowd_fits(c_px, lambda c: _off_rods(c, dark[0], r_px, cfg, calibration))
         if len(more):
             c_px, quality = np.concatenate([c_px, more]), np.concatenate([quality, more_q])
-            again = _dark_regions(dev, c_px, r_px, cfg, calibration)  # the rods with those left out
+            again = _dark_regions(dev, c_px, r_px, cfg, calibration, finder.half)  # the rods with those left out
             if len(again[0]) >= len(dark[0]):
                 dark = again
     rods_px, rod_q, bubbles, rod_msgs, bubble_msgs = dark
@@ -274,9 +288,7 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
         c_px, quality = c_px[keep], quality[keep]
     if len(c_px):
         quality = _flag_near(quality, c_px[:, :2], bubbles, r_px)
-        edge = ((c_px[:, 0] < r_px) | (c_px[:, 1] < r_px) | (c_px[:, 0] > w - 1 - r_px)
-                | (c_px[:, 1] > h - 1 - r_px))
-        quality[edge] *= 0.5
+        quality[_at_edge(c_px, (h, w), r_px)] *= 0.5
     if memory is not None:
         memory.keep(frame, bg, dev, c_px, rods_px, rod_q, bubbles, bubble_msgs, r_px, cfg, calibration)
     det = _detections(c_px, quality, rods_px, rod_q, messages, cfg, calibration)
@@ -384,6 +396,14 @@ class _SearchMemory:
         self.shape = (h, w)
 
 
+def _at_edge(xy_px: np.ndarray, shape: tuple[int, int], r_px: float) -> np.ndarray:
+    """(K,) bool: the centre (K, 2) px lies less than a radius ``r_px`` from the border of a frame
+    of ``shape`` (H, W): the robot is partly outside it."""
+    h, w = shape
+    return ((xy_px[:, 0] < r_px) | (xy_px[:, 1] < r_px) | (xy_px[:, 0] > w - 1 - r_px)
+            | (xy_px[:, 1] > h - 1 - r_px))
+
+
 def _explained(shape_s, robots_px, rods_px, r_px, margin_px, cfg: TrackingConfig, cal: Calibration):
     """(hs, ws) uint8 mask of the sampled pixels that robots (K, 2+) px (discs of r + margin) and
     rods (R, 3) px (their outline grown by margin) cover, on the grid of every _SAMPLE-th pixel."""
@@ -410,7 +430,10 @@ def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemo
     quality. -> Detections (unwarned), or a str saying why the frame must be searched instead:
     a robot not found within a radius of where it was, a robot or rod whose quality dropped
     below ``min_quality``, a rod not found, dark pixels that nothing tracked explains (a
-    newcomer, a bubble), a changed illumination or frame format, a frame that may be unreadable."""
+    newcomer, a bubble), a changed illumination or frame format, a frame that may be unreadable.
+    A robot that was partly outside the frame (centre within a radius of its edge) may be
+    missing (it left: lost, no search), and the halving of its quality there does not count as
+    a drop (a search halves it too)."""
     if not isinstance(frame, np.ndarray) or frame.shape != mem.shape or frame.dtype != mem.dtype:
         return "the frame's shape or dtype changed"
     if frame.dtype.kind == "f":
@@ -453,19 +476,31 @@ def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemo
     x0, x1 = np.clip(cint[:, 0] - reach, 0, w), np.clip(cint[:, 0] + reach + 1, 0, w)
     y0, y1 = np.clip(cint[:, 1] - reach, 0, h), np.clip(cint[:, 1] + reach + 1, 0, h)
     inv_gain = 1.0 / gain
-    for xa, xb, ya, yb in zip(x0.tolist(), x1.tolist(), y0.tolist(), y1.tolist()):  # over robots
-        if xa < xb and ya < yb:
-            d = dev[ya:yb, xa:xb]  # written in place (a view of the buffer)
-            cv2.divide(img[ya:yb, xa:xb], mem.bg[ya:yb, xa:xb], dst=d, scale=inv_gain, dtype=cv2.CV_32F)
-            cv2.subtract(d, 1.0, dst=d)
-            residual[ya:yb, xa:xb] = d
+    if float(np.maximum(x1 - x0, 0) @ np.maximum(y1 - y0, 0)) > 0.4 * h * w:
+        # patches covering much of the frame (many robots): the whole frame at once is cheaper
+        cv2.divide(img, mem.bg, dst=dev, scale=inv_gain, dtype=cv2.CV_32F)
+        cv2.subtract(dev, 1.0, dst=dev)
+        np.copyto(residual, dev)
+    else:
+        for xa, xb, ya, yb in zip(x0.tolist(), x1.tolist(), y0.tolist(), y1.tolist()):  # over robots
+            if xa < xb and ya < yb:
+                d = dev[ya:yb, xa:xb]  # written in place (a view of the buffer)
+                cv2.divide(img[ya:yb, xa:xb], mem.bg[ya:yb, xa:xb], dst=d, scale=inv_gain, dtype=cv2.CV_32F)
+                cv2.subtract(d, 1.0, dst=d)
+                residual[ya:yb, xa:xb] = d
     c_px, quality = finder.find_from(prior_px)
-    if len(c_px) != len(prior_px):
-        return "a tracked robot was not found within a radius of where it was"
+    # a robot partly outside the frame may have left it: it is lost, no search (one that comes
+    # back is seen by the sparse check or found by the next search)
+    edge = _at_edge(prior_px, (h, w), r)
+    found = ~edge
     if len(c_px):
         dist, idx = cKDTree(c_px[:, :2]).query(prior_px, k=1)
-        if (dist > r).any() or len(np.unique(idx)) < len(idx):
+        found = dist <= r
+        if not found[~edge].all() or len(np.unique(idx[found])) < found.sum() or len(c_px) != found.sum():
             return "a tracked robot was not found within a radius of where it was"
+        prior_quality, idx = prior_quality[found], idx[found]
+    elif not edge.all():
+        return "a tracked robot was not found within a radius of where it was"
     # ---- the rods, refined where they were
     rods, rod_q = [], []
     for rod, q_prev in zip(mem.rods_px, mem.rod_quality):  # over rods, few
@@ -481,10 +516,10 @@ def _detect_local(frame, cal: Calibration, cfg: TrackingConfig, mem: _SearchMemo
         return "a tracked robot lies inside a rod's outline"
     if len(c_px):
         quality = _flag_near(quality, c_px[:, :2], mem.bubbles, r)
-        edge = ((c_px[:, 0] < r) | (c_px[:, 1] < r) | (c_px[:, 0] > w - 1 - r) | (c_px[:, 1] > h - 1 - r))
-        quality[edge] *= 0.5
+        # (the halving of a robot partly outside the frame does not count: a search halves it too)
         if ((quality[idx] < cfg.min_quality) & (prior_quality >= cfg.min_quality)).any():
             return "a robot's quality dropped below min_quality"
+        quality[_at_edge(c_px, (h, w), r)] *= 0.5
     mem.rods_px, mem.rod_quality = rods_px, rod_q
     messages += mem.bubble_msgs
     return _detections(c_px, quality, rods_px, rod_q, messages, cfg, cal)
@@ -512,7 +547,11 @@ def _refine_rod_local(img, bg, inv_gain, rod, robots_px, r_px, step_px, cfg: Tra
     cv2.subtract(dev, 1.0, dst=dev)
     mask = np.zeros(dev.shape, np.uint8)
     if len(robots_px):
-        _stamp(mask, np.rint(robots_px[:, :2] - [xa, ya]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
+        rad = int(math.ceil(r_px + 2.0))
+        cen = np.rint(robots_px[:, :2] - [xa, ya]).astype(np.int64)
+        near = ((cen[:, 0] >= -rad) & (cen[:, 0] < xb - xa + rad) & (cen[:, 1] >= -rad)
+                & (cen[:, 1] < yb - ya + rad))  # the discs that reach into the crop
+        _stamp(mask, cen[near], rad, 1)
     out, quality, darkness, settled = _refine_rod(dev, mask, np.array([x - xa, y - ya, phi]), length_px,
                                                   width_px, iterations=8)
     out[:2] += [xa, ya]
@@ -540,15 +579,23 @@ class _RobotFinder:
         # ``residual`` is a buffer of the frame's shape with the same patches copied in
         self.residual = residual
         self.blur_px = math.nan  # the blur :meth:`find` read on the frame's robots, px
+        self.half: np.ndarray | None = None  # the half-resolution frame :meth:`find` searched
 
-    def candidates_mf(self, img: np.ndarray) -> np.ndarray:
+    def candidates_mf(self, img: np.ndarray, half: np.ndarray | None = None) -> np.ndarray:
         """(C, 2) x_px, y_px of peaks of a steerable matched filter on the half-resolution
         frame: the generic robot's rotation average plus its first angular harmonic, so the
         best-orienting score costs three correlations."""
         h, w = img.shape
-        half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-        k0, kc, ks, ideal = _steerable_kernels(0.5 * self.r, 0.5 * self.blur)
-        c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
+        if half is None:
+            half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        k0, kc, ks, ideal, raw0, mean0 = _steerable_kernels(0.5 * self.r, 0.5 * self.blur)
+        if np.count_nonzero(raw0) < 0.5 * raw0.size:
+            # the zero-mean kernel's correlation as the raw kernel's (its zeros skipped: cheaper)
+            # minus the mean times the box sum
+            box = cv2.boxFilter(half, -1, k0.shape[::-1], normalize=False, borderType=cv2.BORDER_REPLICATE)
+            c0 = cv2.scaleAdd(box, -mean0, cv2.filter2D(half, -1, raw0, borderType=cv2.BORDER_REPLICATE))
+        else:
+            c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
         cc = cv2.filter2D(half, -1, kc, borderType=cv2.BORDER_REPLICATE)
         cs = cv2.filter2D(half, -1, ks, borderType=cv2.BORDER_REPLICATE)
         score = (c0 + cv2.magnitude(cc, cs)) * np.float32(1.0 / ideal)
@@ -568,14 +615,15 @@ class _RobotFinder:
         self.peak_score = s0
         return np.stack([2.0 * (xs + np.clip(dx, -1, 1)) + 0.5, 2.0 * (ys + np.clip(dy, -1, 1)) + 0.5], -1)
 
-    def _patch(self, arr: np.ndarray, cint: np.ndarray) -> np.ndarray:
-        """(K, P, P) windows of arr around integer centres (edges replicated)."""
+    def _patch(self, arr: np.ndarray, cint: np.ndarray, pad: int | None = None) -> np.ndarray:
+        """(K, P, P) windows of arr around integer centres (edges replicated), P = 2 pad + 1
+        (default: the finder's pad)."""
         h, w = arr.shape
-        pad = self.pad
+        pad = self.pad if pad is None else pad
         x, y = cint[:, 0], cint[:, 1]
         inner = (x >= pad) & (x < w - pad) & (y >= pad) & (y < h - pad)
         if inner.all():  # windows wholly inside: read them through a strided view, no index arrays
-            return np.lib.stride_tricks.sliding_window_view(arr, (2 * pad + 1, 2 * pad + 1))[y - pad, x - pad]
+            return _windows(arr, 2 * pad + 1)[y - pad, x - pad]
         off = np.arange(-pad, pad + 1)
         rows = np.clip(cint[:, 1, None, None] + off[None, :, None], 0, h - 1)
         cols = np.clip(cint[:, 0, None, None] + off[None, None, :], 0, w - 1)
@@ -586,7 +634,9 @@ class _RobotFinder:
         """A search of the whole frame -> (K, 3) x_px, y_px, heading angle in the image (rad);
         (K,) quality."""
         cfg, r = self.cfg, self.r
-        cand = self.candidates_mf(self.dev)
+        h, w = self.dev.shape
+        self.half = cv2.resize(self.dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)  # (kept for the rods)
+        cand = self.candidates_mf(self.dev, self.half)
         if len(cand) == 0:
             return np.zeros((0, 3)), np.zeros(0)
         support = self._support()
@@ -710,15 +760,18 @@ class _RobotFinder:
         cell = np.rint((c - 0.5) / 2.0).astype(np.int64) - n // 2  # the patch's corner
         hh, ww = h // 2, w // 2
         x, y = cell[:, 0], cell[:, 1]
-        if ((x >= 0) & (x <= ww - n) & (y >= 0) & (y <= hh - n)).all():
-            # the half-resolution patches (2 x 2 means, as cv2.INTER_AREA) from the frame's own
-            full = np.lib.stride_tricks.sliding_window_view(img, (2 * n, 2 * n))[2 * y, 2 * x]
-            patch = full.reshape(len(c), n, 2, n, 2).mean(axis=(2, 4), dtype=np.float32)
-        else:  # next to the frame's edge: the cells clamped to it, as the half-resolution frame's edge
+        # the half-resolution patches (2 x 2 means, as cv2.INTER_AREA) from the frame's own
+        inner = (x >= 0) & (x <= ww - n) & (y >= 0) & (y <= hh - n)
+        patch = np.empty((len(c), n, n), np.float32)
+        if inner.any():  # patches wholly inside: through a strided view
+            full = _windows(img, 2 * n)[2 * y[inner], 2 * x[inner]]
+            patch[inner] = np.float32(0.25) * (full[:, 0::2, 0::2] + full[:, 1::2, 0::2] + full[:, 0::2, 1::2]
+                                               + full[:, 1::2, 1::2])
+        if not inner.all():  # next to the frame's edge: the cells clamped to it, as the half-resolution frame's edge
             off = np.arange(n)
-            iy = (2 * np.clip(y[:, None] + off, 0, hh - 1))[:, :, None]
-            ix = (2 * np.clip(x[:, None] + off, 0, ww - 1))[:, None, :]
-            patch = np.float32(0.25) * (img[iy, ix] + img[iy + 1, ix] + img[iy, ix + 1] + img[iy + 1, ix + 1])
+            iy = (2 * np.clip(y[~inner, None] + off, 0, hh - 1))[:, :, None]
+            ix = (2 * np.clip(x[~inner, None] + off, 0, ww - 1))[:, None, :]
+            patch[~inner] = np.float32(0.25) * (img[iy, ix] + img[iy + 1, ix] + img[iy, ix + 1] + img[iy + 1, ix + 1])
         resp = (patch.reshape(len(c), n * n) @ kernels).reshape(len(c), 3, 9)  # (K, kernel, cell)
         best = (resp[:, 0] + np.hypot(resp[:, 1], resp[:, 2])).max(axis=1)  # the score's best cell
         return best.astype(np.float64) / (2.0 * self.cfg.min_score)
@@ -983,12 +1036,14 @@ class _RobotFinder:
             return none
         # groups of at most three, the closest pairs joined first (a chain along a packed row
         # splits into its tightest pairs and triples)
-        group = np.arange(len(cand))
         d = np.hypot(*(cand[pairs[:, 0]] - cand[pairs[:, 1]]).T)
-        for i, j in pairs[np.argsort(d, kind="stable")]:  # over close pairs of failed candidates, few
+        group, count = list(range(len(cand))), [1] * len(cand)  # each candidate's group, each group's size
+        for i, j in pairs[np.argsort(d, kind="stable")].tolist():  # over close pairs of failed candidates, few
             gi, gj = group[i], group[j]
-            if gi != gj and np.count_nonzero(group == gi) + np.count_nonzero(group == gj) <= 3:
-                group[group == gj] = gi
+            if gi != gj and count[gi] + count[gj] <= 3:
+                group = [gi if g == gj else g for g in group]
+                count[gi], count[gj] = count[gi] + count[gj], 0
+        group = np.array(group)
         labels, size = np.unique(group, return_counts=True)
         members = [np.flatnonzero(group == g) for g in labels[size >= 2]]
         if not members:
@@ -1037,25 +1092,26 @@ class _RobotFinder:
         """The last candidates' peak strength, 1 = twice the score a candidate needs."""
         return self.peak_score / (2.0 * self.cfg.min_score)
 
-    def _cap_guess(self, img: np.ndarray, c: np.ndarray) -> np.ndarray:
+    def _inner_patch(self, img: np.ndarray, c: np.ndarray):
+        """The windows (K, P', P') of img around the robots at c (K, 2) px that the cap moment and
+        the body test read (the inner disc of radius r - 1 around any centre within half a pixel
+        of the window's middle), and their pixels' offsets px, py (K, P', P') from the centres."""
+        m = min(self.pad, int(math.ceil(self.r - 0.5)))
         cint = np.rint(c).astype(np.int64)
-        off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
-        dv = self._patch(img, cint)
+        off = np.arange(-m, m + 1, dtype=np.float32)
+        dv = self._patch(img, cint, m)
         px = off[None, None, :] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]
         py = off[None, :, None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
-        mx, my, _ = _cap_moment(dv, px, py, self.r)
+        return dv, px, py
+
+    def _cap_guess(self, img: np.ndarray, c: np.ndarray) -> np.ndarray:
+        mx, my, _ = _cap_moment(*self._inner_patch(img, c), self.r)
         return np.arctan2(my, mx)
 
     def _contrasts(self, c_fit, cap_fit) -> tuple[np.ndarray, np.ndarray]:
         """(K,) cap contrast and (K,) body brightness of robots at c_fit (K, 2) px with cap
         angles (K,) on the frame (see ``min_cap_contrast``, ``min_body_contrast``)."""
-        r = self.r
-        cint = np.rint(c_fit).astype(np.int64)
-        off = np.arange(-self.pad, self.pad + 1, dtype=np.float32)
-        dv = self._patch(self.dev, cint)
-        px = off[None, None, :] + (cint[:, 0] - c_fit[:, 0]).astype(np.float32)[:, None, None]
-        py = off[None, :, None] + (cint[:, 1] - c_fit[:, 1]).astype(np.float32)[:, None, None]
-        return _contrast_body(dv, px, py, cap_fit, r)
+        return _contrast_body(*self._inner_patch(self.dev, c_fit), cap_fit, self.r)
 
     def _accept(self, c_fit, cap_fit, amp, ncc, cand, support, max_move: float | None = None):
         """Which fitted candidates are robots, and their quality in [0, 1]; a fit that moved
@@ -1083,8 +1139,9 @@ class _RobotFinder:
 def _steerable_kernels(r: float, blur: float = 0.0):
     """Correlation kernels (float32, odd size) of the generic robot of radius r px (blurred to
     a total blur of ``blur`` px when that exceeds the generic look's half pixel): its rotation
-    average (zero mean), its first angular harmonic (cos and sin parts), and the score an
-    ideal robot gets."""
+    average (zero mean), its first angular harmonic (cos and sin parts), the score an ideal
+    robot gets, and the rotation average before its mean was taken off (zero outside the disc:
+    a correlation skips zero coefficients) with that mean."""
     extra = math.sqrt(max(blur * blur - 0.25, 0.0)) if blur > 0.5 else 0.0  # beyond the generic look
     pad = int(math.ceil(r + 1.5 + 2.0 * extra))
     up = 4
@@ -1103,11 +1160,14 @@ def _steerable_kernels(r: float, blur: float = 0.0):
     else:
         blur_up = lambda a: a
     small = lambda a: cv2.resize(blur_up(a).astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
-    k0 = small(t0)
-    k0 -= k0.mean()
+    raw0 = small(t0)
+    mean0 = raw0.mean()
+    k0 = raw0 - mean0
     kc, ks = small(t1 * np.cos(phi)), small(t1 * np.sin(phi))
     ideal = float((k0 * k0).sum() + (kc * kc).sum())
-    return k0, kc, ks, ideal
+    for arr in (k0, kc, ks, raw0):
+        arr.setflags(write=False)
+    return k0, kc, ks, ideal, raw0, float(mean0)
 
 
 @functools.lru_cache(maxsize=8)
@@ -1115,7 +1175,7 @@ def _shifted_kernels(r: float, blur: float = 0.0) -> tuple[np.ndarray, int]:
     """((n * n, 27) float32, n): the steerable kernels of :func:`_steerable_kernels` (divided by
     the ideal score) placed at each cell of the 3 x 3 block in the middle of an (n, n) patch,
     columns ordered (kernel, cell): one product gives the three responses at the nine cells."""
-    k0, kc, ks, ideal = _steerable_kernels(r, blur)
+    k0, kc, ks, ideal = _steerable_kernels(r, blur)[:4]
     m = k0.shape[0]
     n = m + 2
     out = np.zeros((3, 9, n, n), np.float32)
@@ -1140,12 +1200,13 @@ _OUTLINE = 1.2  # matched-filter peaks this close to a robot's centre (radii) ar
 def _contrast_body(dv, px, py, cap, r):
     """(K,) cap contrast and (K,) body brightness of the patches dv (K, P, P) (I / I0 - 1) whose
     pixels lie at px, py (K, P, P) px from the robots' centres, cap angles cap (K,)."""
-    mx, my, _ = _cap_moment(dv, px, py, r)
+    dist = np.sqrt(px * px + py * py)
+    mx, my, _ = _cap_moment(dv, px, py, r, dist)
     # first moment of a half-disc split: (contrast / 2) * 4 (r - 1) / (3 pi)
     contrast = np.hypot(mx, my) / (2.0 * (r - 1.0) / (3.0 * math.pi))
-    ux, uy = np.cos(cap)[:, None, None], np.sin(cap)[:, None, None]
+    ux, uy = np.cos(cap).astype(np.float32)[:, None, None], np.sin(cap).astype(np.float32)[:, None, None]
     # the uncapped half's brightness, inside the refraction ring and off the terminator
-    core = np.clip(r - 2.5 - np.sqrt(px * px + py * py), 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
+    core = np.clip(np.float32(r - 2.5) - dist, 0.0, 1.0) * ((px * ux + py * uy) < -1.0)
     body = (dv * core).sum(axis=(1, 2)) / np.maximum(core.sum(axis=(1, 2)), 1e-9)
     return contrast, body
 
@@ -1184,10 +1245,10 @@ def _blur_expectation(r: float, pad: int, blur: float) -> tuple[float, float]:
 
 def _isolated(c: np.ndarray, dist: float) -> np.ndarray:
     """(K,) bool: no other point within dist."""
-    if len(c) < 2:
-        return np.ones(len(c), bool)
-    d, _ = cKDTree(c).query(c, k=2)
-    return d[:, 1] > dist
+    alone = np.ones(len(c), bool)
+    if len(c) >= 2:
+        alone[cKDTree(c).query_pairs(dist, output_type="ndarray").ravel()] = False
+    return alone
 
 
 @functools.lru_cache(maxsize=32)
@@ -1225,10 +1286,11 @@ def _fit_grid(r: float, pad: int, blur: float = 0.0):
 
 
 def _fit_jacobian(template, u, v, inside_w, window):
-    """(t, j, jj, win, ncc_mask, tc) of a (P, P) template at the window's M pixels: the template
-    t (M,), the Jacobian columns j (M, 5) [T, 1, -T_u, -T_v, dT/dtheta] (the amplitude factors are
-    pulled out), their products jj (M, 25), the window's weights win (M,), the pixels the
-    normalised correlation uses (M,) bool and the template there minus its mean."""
+    """(t, j, jj, win, ncc_mask, tc, normal0_inv) of a (P, P) template at the window's M pixels:
+    the template t (M,), the Jacobian columns j (M, 5) [T, 1, -T_u, -T_v, dT/dtheta] (the
+    amplitude factors are pulled out), their products jj (M, 25), the window's weights win (M,),
+    the pixels the normalised correlation uses (M,) bool, the template there minus its mean, and
+    the inverse (5, 5) of the normal matrix of a fit's first step (the window's weights, amplitude 1)."""
     tv2, tu2 = np.gradient(template)
     rot = (v * tu2 - u * tv2).reshape(-1)[inside_w]  # d T / d theta for a rotation of the grid
     t, tu, tv = (a.reshape(-1)[inside_w] for a in (template, tu2, tv2))
@@ -1237,10 +1299,17 @@ def _fit_jacobian(template, u, v, inside_w, window):
     win = window.reshape(-1)[inside_w].astype(np.float32)
     m = win > 0.5
     tc = t[m] - t[m].mean()
-    out = (t, j, jj, win, m, tc)
+    # the inverse normal matrix of a fit's first step (the window's weights alone, amplitude 1)
+    normal0_inv = np.linalg.inv((win @ jj).astype(np.float64).reshape(5, 5) + _EYE5_1E9)
+    out = (t, j, jj, win, m, tc, normal0_inv)
     for arr in out:
         arr.setflags(write=False)
     return out
+
+
+_EYE5_1E9 = 1e-9 * np.eye(5)  # the fit's normal equations' regularisation
+_STEP_LO = np.array([-1.5, -1.5, -0.4])  # the largest step of a fit's iteration: du, dv px, dtheta rad
+_STEP_HI = -_STEP_LO
 
 
 class _TemplateFit:
@@ -1252,43 +1321,59 @@ class _TemplateFit:
         self.dev, self.r, self.pad = dev, r, pad
         grid = _fit_grid(float(r), int(pad), float(blur))
         self.u, self.v, self.window, self._in, self.uf, self.vf = grid[:6]
+        self._win_in = self.window.reshape(-1)[self._in]  # the window's weights at its pixels
         self.template = grid[6] if template is None else template
         # the template's terms of the normal equations: shared while the template is the generic one
         self._jac = grid[7] if template is None or template is grid[6] else _fit_jacobian(
             self.template, self.u, self.v, self._in, self.window)
+        self._win_sum = self._jac[3].sum()
         self._own = np.zeros(0)  # amplitudes of the robots whose own template is put back (deblended)
+        self._uv1: np.ndarray | None = None  # (3, M) 1, u, v at the window's pixels (see _maps)
         self._own_pose = None  # where those templates were, (c (K, 2), angle (K,)), if not the start
+
+    def _maps(self, x, y, ca, sa) -> tuple[np.ndarray, np.ndarray]:
+        """(K, M) float32 x + u ca - v sa, y + u sa + v ca at the window's pixels (u, v): the grid
+        turned by an angle (cos ca, sin sa (K,)) and placed at (x, y) (K,), in one product."""
+        if self._uv1 is None:
+            self._uv1 = np.stack([np.ones_like(self.uf), self.uf, self.vf])  # (3, M)
+        a = np.empty((2, len(x), 3), np.float32)
+        a[0, :, 0], a[0, :, 1], a[0, :, 2] = x, ca, -sa
+        a[1, :, 0], a[1, :, 1], a[1, :, 2] = y, sa, ca
+        m = a @ self._uv1
+        return m[0], m[1]
 
     def _sample(self, c: np.ndarray, angle: np.ndarray) -> np.ndarray:
         """(K, M) the frame at the window's pixels of every robot's rotated grid."""
-        ca = np.cos(angle).astype(np.float32)[:, None]
-        sa = np.sin(angle).astype(np.float32)[:, None]
-        cf = c.astype(np.float32)
-        mx = cf[:, 0, None] + self.uf * ca - self.vf * sa
-        my = cf[:, 1, None] + self.uf * sa + self.vf * ca
+        mx, my = self._maps(c[:, 0], c[:, 1], np.cos(angle), np.sin(angle))
         return cv2.remap(self.dev, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def _own_at(self, c, angle, c0, a0, own) -> np.ndarray:
         """(K, M) the robot's removed template (placed at c0, a0) as seen from the grid at c,
         angle."""
-        ca, sa = np.cos(angle)[:, None], np.sin(angle)[:, None]
-        x = c[:, 0, None] + self.uf * ca - self.vf * sa - c0[:, 0, None]
-        y = c[:, 1, None] + self.uf * sa + self.vf * ca - c0[:, 1, None]
-        cb, sb = np.cos(a0)[:, None], np.sin(a0)[:, None]
-        tu = (x * cb + y * sb + self.pad).astype(np.float32)
-        tv = (-x * sb + y * cb + self.pad).astype(np.float32)
+        # the grid's pixels in the template's frame: its centre there, plus the grid turned by
+        # the angle between the two
+        cb, sb = np.cos(a0), np.sin(a0)
+        ex, ey = c[:, 0] - c0[:, 0], c[:, 1] - c0[:, 1]
+        da = angle - a0
+        tu, tv = self._maps(ex * cb + ey * sb + self.pad, ey * cb - ex * sb + self.pad, np.cos(da), np.sin(da))
         t = cv2.remap(self.template, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         # the rendered sprite was cut by the window around its rounded centre: close enough here
-        return t * own[:, None].astype(np.float32)
+        t *= own.astype(np.float32)[:, None]
+        return t
 
     def _minus_partners(self, s, c, angle, amp, partners) -> np.ndarray:
         """(K, M) samples s minus every robot's partners' templates seen from its grid."""
+        has = [np.flatnonzero(col >= 0) for col in partners.T]  # over the partner columns, two at most
+        rows = np.concatenate(has)
         s = s.copy()
-        for col in partners.T:  # over the partner columns, two at most
-            has = np.flatnonzero(col >= 0)
-            if len(has):
-                p = col[has]
-                s[has] -= self._own_at(c[has], angle[has], c[p], angle[p], amp[p])
+        if len(rows) == 0:
+            return s
+        p = np.concatenate([col[h] for col, h in zip(partners.T, has)])
+        t = self._own_at(c[rows], angle[rows], c[p], angle[p], amp[p])  # all the columns at once
+        at = 0
+        for h in has:  # the columns in turn: a row is in each at most once
+            s[h] -= t[at:at + len(h)]
+            at += len(h)
         return s
 
     def subtract(self, img: np.ndarray, c: np.ndarray, angle: np.ndarray, amp: np.ndarray,
@@ -1297,22 +1382,35 @@ class _TemplateFit:
         k, p = len(c), self.u.shape[0]
         if k == 0:
             return
+        # the sprites at the window's pixels only (its weight is 0 elsewhere)
         cint = np.rint(c).astype(np.int64)
-        dx = self.u[None] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None, None]  # pixel - centre
-        dy = self.v[None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None, None]
-        ca = np.cos(angle).astype(np.float32)[:, None, None]
-        sa = np.sin(angle).astype(np.float32)[:, None, None]
-        tu = dx * ca + dy * sa + self.pad  # template column
-        tv = -dx * sa + dy * ca + self.pad
-        sprites = cv2.remap(self.template, tu.reshape(k, p * p), tv.reshape(k, p * p), cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).reshape(k, p, p)
-        sprites *= ((sign * amp).astype(np.float32)[:, None, None] * self.window[None])
+        dx = self.uf[None] + (cint[:, 0] - c[:, 0]).astype(np.float32)[:, None]  # pixel - centre
+        dy = self.vf[None] + (cint[:, 1] - c[:, 1]).astype(np.float32)[:, None]
+        ca = np.cos(angle).astype(np.float32)[:, None]
+        sa = np.sin(angle).astype(np.float32)[:, None]
+        tu = dx * ca + dy * sa + np.float32(self.pad)  # template column
+        tv = dy * ca - dx * sa + np.float32(self.pad)
+        sprites = cv2.remap(self.template, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=0.0)
+        sprites *= (sign * amp).astype(np.float32)[:, None] * self._win_in[None]
+        # every robot's window pixels at once, in the robots' order (overlaps accumulate as a loop
+        # over the robots would); pixels outside the frame are dropped
         h, w = img.shape
-        for i in range(k):  # over robots, a whole-patch operation each
-            x0, y0 = int(cint[i, 0]) - self.pad, int(cint[i, 1]) - self.pad
-            ax, ay, bx, by = max(x0, 0), max(y0, 0), min(x0 + p, w), min(y0 + p, h)
-            if ax < bx and ay < by:
-                img[ay:by, ax:bx] -= sprites[i, ay - y0:by - y0, ax - x0:bx - x0]
+        x, y = cint[:, 0], cint[:, 1]
+        ou, ov = self.uf.astype(np.int64), self.vf.astype(np.int64)
+        pad = self.pad
+        if ((x >= pad) & (x < w - pad) & (y >= pad) & (y < h - pad)).all():
+            flat = (y * w + x)[:, None] + (ov * w + ou)[None]
+            vals = sprites
+        else:
+            rows = np.broadcast_to(y[:, None] + ov[None], sprites.shape)
+            cols = np.broadcast_to(x[:, None] + ou[None], sprites.shape)
+            inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+            flat, vals = rows[inside] * w + cols[inside], sprites[inside]
+        if img.flags.c_contiguous:
+            np.subtract.at(img.reshape(-1), flat.reshape(-1), vals.reshape(-1))
+        else:
+            np.subtract.at(img, np.divmod(flat.reshape(-1), w), vals.reshape(-1))
 
     def fit_deblended(self, residual, c, angle, amp, iterations: int = 2, start=None, partners=None):
         """Refit robots on ``residual`` (the frame minus every robot's fitted template, theirs
@@ -1338,16 +1436,17 @@ class _TemplateFit:
         ``partners`` (K, P) int: indices (in this batch, -1 for none) of robots fitted jointly
         with each one: every step fits a robot on the frame minus its partners' current templates
         (a joint least-squares fit of the group, iterated)."""
-        t, j, jj, win, m, tv_ = self._jac
-        c = c.astype(np.float64).copy()
-        angle = angle.astype(np.float64).copy()
+        t, j, jj, win, m, tv_, normal0_inv = self._jac
+        c = c.astype(np.float64)  # (copies)
+        angle = angle.astype(np.float64)
         k = len(c)
         amp = np.ones(k)
-        robust = np.ones((k, t.size), np.float32)
         tf = t
         own = self._own.copy() if add_own else None
         c0, a0 = (c.copy(), angle.copy()) if self._own_pose is None or not add_own else (
             np.asarray(self._own_pose[0], np.float64), np.asarray(self._own_pose[1], np.float64))
+        scale_d = np.ones((k, 5))  # the Jacobian's amplitude factors [1, 1, amp, amp, amp]
+        w = None  # the window's weights times the robust ones (K, M); None: the window's alone
         for it in range(iterations):
             s = self._sample(c, angle) if it > 0 or sample is None else sample
             if own is not None:  # the robot's own template was taken out with the others: put it back
@@ -1355,23 +1454,32 @@ class _TemplateFit:
             if partners is not None:
                 s = self._minus_partners(s, c, angle, amp, partners)
             sf = s
-            w = win[None, :] * robust
-            d = np.stack([np.ones(k), np.ones(k), amp, amp, amp], -1)  # (K, 5)
-            a_mat = (w @ jj).astype(np.float64).reshape(k, 5, 5) * d[:, :, None] * d[:, None, :] + 1e-9 * np.eye(5)
-            rhs = ((w * sf) @ j).astype(np.float64) * d
-            sol = np.linalg.solve(a_mat, rhs[..., None])[..., 0]
+            if w is None:  # the first step: every robot has the same normal matrix (amplitude 1)
+                rhs = ((sf * win) @ j).astype(np.float64)
+                sol = rhs @ normal0_inv.T
+            else:
+                a_mat = (w @ jj).astype(np.float64).reshape(k, 5, 5)
+                a_mat *= scale_d[:, :, None]
+                a_mat *= scale_d[:, None, :]
+                a_mat += _EYE5_1E9
+                rhs = ((w * sf) @ j).astype(np.float64)
+                rhs *= scale_d
+                sol = np.linalg.solve(a_mat, rhs[..., None])[..., 0]
             amp, off = sol[:, 0], sol[:, 1]
-            du = np.clip(sol[:, 2], -1.5, 1.5)
-            dv_ = np.clip(sol[:, 3], -1.5, 1.5)
-            dth = np.clip(sol[:, 4], -0.4, 0.4)
+            steps = np.minimum(np.maximum(sol[:, 2:], _STEP_LO), _STEP_HI)  # du, dv (px), dtheta (rad)
             ca, sa = np.cos(angle), np.sin(angle)
-            c[:, 0] += du * ca - dv_ * sa
-            c[:, 1] += du * sa + dv_ * ca
-            angle += dth
-            res = sf - (amp.astype(np.float32)[:, None] * tf[None, :] + off.astype(np.float32)[:, None])
-            scale = 1.25 * (np.abs(res) @ win) / win.sum() + np.float32(1e-6)  # ~ the residual's sigma
+            c[:, 0] += steps[:, 0] * ca - steps[:, 1] * sa
+            c[:, 1] += steps[:, 0] * sa + steps[:, 1] * ca
+            angle += steps[:, 2]
+            res = amp.astype(np.float32)[:, None] * tf[None, :]
+            res += off.astype(np.float32)[:, None]
+            np.subtract(sf, res, out=res)
+            scale = 1.25 * (np.abs(res) @ win) / self._win_sum + np.float32(1e-6)  # ~ the residual's sigma
             res *= (0.5 / scale)[:, None]
-            robust = 1.0 / (1.0 + res * res)
+            np.multiply(res, res, out=res)
+            res += np.float32(1.0)
+            w = np.divide(win, res, out=res)  # the window's weights times 1 / (1 + (res / 2 sigma)^2)
+            scale_d[:, 2:] = amp[:, None]
         s = self._sample(c, angle)
         if own is not None:
             s = s + self._own_at(c, angle, c0, a0, own)
@@ -1384,13 +1492,21 @@ class _TemplateFit:
         return c, angle, amp, ncc
 
 
-def _cap_moment(dv, px, py, r):
+def _cap_moment(dv, px, py, r, dist=None):
     """First moment (K,), (K,) of the darkness -dv over the inner disc (radius r - 1, clear of
-    neighbours' edges) about the centre, and that disc's weights (K, P, P)."""
-    disc = np.clip(r - 1.0 - np.sqrt(px * px + py * py), 0.0, 1.0)
+    neighbours' edges) about the centre, and that disc's weights (K, P, P). ``dist``: the
+    pixels' distances from the centre, if at hand."""
+    disc = np.clip(np.float32(r - 1.0) - (np.sqrt(px * px + py * py) if dist is None else dist), 0.0, 1.0)
     area = disc.sum(axis=(1, 2))
     wd = disc * dv
     return -(wd * px).sum(axis=(1, 2)) / area, -(wd * py).sum(axis=(1, 2)) / area, disc
+
+
+def _windows(arr: np.ndarray, n: int) -> np.ndarray:
+    """(H - n + 1, W - n + 1, n, n) read-only view of every n x n window of arr (H, W), as
+    np.lib.stride_tricks.sliding_window_view gives it, without its checks."""
+    h, w = arr.shape
+    return np.lib.stride_tricks.as_strided(arr, (h - n + 1, w - n + 1, n, n), arr.strides * 2, writeable=False)
 
 
 def _strongest(xy: np.ndarray, score: np.ndarray, min_dist: float) -> np.ndarray:
@@ -1472,18 +1588,20 @@ def _stamp(img: np.ndarray, centres: np.ndarray, radius: int, value: int) -> Non
     img[ys[ok], xs[ok]] = value
 
 
-def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
+def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration, half=None):
     """Rods and large dark blobs -> (rods (R, 3) x_px, y_px, phi_px; quality (R,);
-    bubble boxes [(x0, y0, x1, y1) px]; messages; the messages about bubbles)."""
+    bubble boxes [(x0, y0, x1, y1) px]; messages; the messages about bubbles). ``half``: dev at
+    half resolution (cv2.INTER_AREA), if at hand."""
     h, w = dev.shape
-    half = cv2.resize(dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    if half is None:
+        half = cv2.resize(dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
     mask = (half < -cfg.rod_threshold).astype(np.uint8)
     k = max(3, int(round(0.3 * cfg.rod_width_um / cal.um_per_px)) | 1)  # half-res px, < the rod's width
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    robot_mask = np.zeros((h, w), np.uint8)
-    # erase the robots' discs (caps are dark too); mark them at full resolution
+    robot_mask = None  # the robots' discs at full resolution, marked around each rod (below)
+    stamped = np.zeros(len(robots_px), bool)
+    # erase the robots' discs (caps are dark too)
     _stamp(mask, np.rint(robots_px[:, :2] / 2 - 0.25).astype(np.int64), int(math.ceil((r_px + 1.5) / 2)), 0)
-    _stamp(robot_mask, np.rint(robots_px[:, :2]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
     # Grana's block-based labelling: the same labels as the default, its statistics ~3x faster
     n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
     s = cal.um_per_px
@@ -1508,6 +1626,14 @@ def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration):
             cx = 2 * (x0 + m["m10"] / m["m00"]) + 0.5
             cy = 2 * (y0 + m["m01"] / m["m00"]) + 0.5
             phi = 0.5 * math.atan2(2 * mu11, mu20 - mu02)
+            if robot_mask is None:
+                robot_mask = np.zeros((h, w), np.uint8)
+            # the robots whose discs _refine_rod may read (its window along the rod, wherever it
+            # moves the rod to) and that are not marked yet
+            near = ~stamped & (np.hypot(robots_px[:, 0] - cx, robots_px[:, 1] - cy)
+                               < 0.75 * length_px + width_px + r_px + 10.0)
+            _stamp(robot_mask, np.rint(robots_px[near, :2]).astype(np.int64), int(math.ceil(r_px + 2.0)), 1)
+            stamped |= near
             rod, q, _, _ = _refine_rod(dev, robot_mask, np.array([cx, cy, phi]), length_px, width_px)
             if touches:
                 q = min(q, 0.2)
@@ -1642,9 +1768,11 @@ class Tracker:
             a detection's quality drops below ``min_quality``, a rod is not seen where it was,
             the illumination changed, or a sparse check (every 4th pixel of every 4th row) sees
             dark pixels that no tracked robot, rod or dark spot of the last search explains (a
-            newcomer's cap, a bubble); and every frame is searched while a slot's robot is lost.
-            1: search every frame. A robot that comes into view is found at once if the sparse
-            check sees it, else within this many frames.
+            newcomer's cap, a bubble); and every frame is searched while a slot's robot is lost,
+            unless it was lost partly outside the frame (its centre within a radius of the edge:
+            it may have left; the sparse check and the next search see it come back, as they see
+            newcomers). 1: search every frame. A robot that comes into view is found at once if
+            the sparse check sees it, else within this many frames.
 
     After :meth:`detect` (or :meth:`update`), ``last_searched`` says whether the frame was
     searched as a whole and ``last_fallback`` why a frame meant to be fitted locally was
@@ -1699,10 +1827,13 @@ class Tracker:
         the tracked robots fitted and the rods refined in patches around where they were; link
         the result with :meth:`update_detections`."""
         self.last_fallback = None
-        lost = (self._assigned & (self._missed > 0)).any()
-        if (self._since_search + 1 < self.search_every and self._assigned.any() and not lost
+        lost = self._assigned & (self._missed > 0)
+        if lost.any() and self._memory.ready:  # robots that left across the frame's edge: no search
+            lost[lost] = ~_at_edge(self.calibration.um_to_px(self._pos[lost, :2]), self._memory.shape,
+                                   0.5 * self.config.robot_diameter_um / self.calibration.um_per_px)
+        if (self._since_search + 1 < self.search_every and self._assigned.any() and not lost.any()
                 and self._memory.ready):
-            slots = np.flatnonzero(self._assigned)
+            slots = np.flatnonzero(self._assigned & (self._missed == 0))
             prior_px = self.calibration.um_to_px(self._pos[slots, :2])
             out = _detect_local(frame, self.calibration, self.config, self._memory, prior_px,
                                 self._quality[slots], self.max_step_um)
@@ -1732,7 +1863,12 @@ class Tracker:
         slots = np.flatnonzero(self._assigned)
         used = np.zeros(len(xy), bool)
         if len(slots) and len(xy):
-            d = np.sqrt(((self._pos[slots, None, :2] - xy[None, :, :]) ** 2).sum(-1))
+            dx = self._pos[slots, 0, None] - xy[None, :, 0]
+            dy = self._pos[slots, 1, None] - xy[None, :, 1]
+            dx *= dx
+            dy *= dy
+            dx += dy
+            d = np.sqrt(dx, out=dx)  # (slots, detections) um
             reach = self.max_step_um * (self._missed[slots] + 1.0)
             big = 1e6
             cost = np.where(d <= reach[:, None], d, big)
@@ -1740,9 +1876,9 @@ class Tracker:
             ok = cost[rows, cols] < big
             rows, cols = rows[ok], cols[ok]
             self._flag_ambiguous(d, reach, rows, cols, slots, events, t_s, quality, det)
-            for r, c in zip(slots[rows], cols):
-                if self._missed[r] > 0:
-                    events.append(TrackEvent("found", int(r), float(t_s), tuple(map(float, xy[c]))))
+            back = self._missed[slots[rows]] > 0
+            for r, c in zip(slots[rows][back].tolist(), cols[back].tolist()):  # over the robots found again, few
+                events.append(TrackEvent("found", int(r), float(t_s), tuple(map(float, xy[c]))))
             s = slots[rows]
             self._pos[s] = det.robots_um[cols]
             self._missed[s] = 0

@@ -3,6 +3,7 @@
 
 import warnings
 
+import cv2
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
@@ -442,6 +443,38 @@ def test_local_fits_give_the_poses_a_full_detect_gives():
     assert np.median(dths) < 1.0 and max(dths) < 10.0
 
 
+def test_tracker_fits_locally_while_a_robot_is_out_across_the_edge():
+    """A robot that walks out across the frame's edge is lost there without forcing a search of
+    every frame; when it walks back in, the sparse check sees it, the frame is searched and the
+    robot is found in its old slot; the others keep theirs throughout."""
+    cam = MicroscopeCamera(CAL, SHAPE, seed=13)
+    tracker = Tracker(CAL, n_max=6, max_step_um=3.0, search_every=100, keep_frames=8)
+    robots = np.array([[-30.0, 20.0, 0.5], [10.0, -25.0, -1.0], [54.0, 5.0, 2.0]])
+    xs = [54.0, 56.5, 59.0, 61.5, 64.0, 66.5, 69.0, 66.5, 64.0, 61.5, 59.0, 56.5]  # the edge is at 64 um
+    searched, kinds = [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TrackingWarning)
+        for k, x in enumerate(xs):
+            robots[2, 0] = x
+            s = tracker.update(cam.render(robots), 0.3 * k)
+            searched.append(tracker.last_searched)
+            kinds += [(e.kind, e.slot) for e in s.events]
+            r, c, d = _match(robots, s.robots_um[s.present])
+            assert len(r) == s.present.sum()  # no false ones
+            assert (d[robots[r, 0] < 60.0] < 0.3).all()  # the issue's bound, inside the field
+            slots = np.flatnonzero(s.present)[c[np.argsort(r)]]
+            if k == 0:
+                first = slots
+            assert np.array_equal(slots[:2], first[:2])  # the two inside are always seen, in their slots
+            if x < 60.0:  # more than a radius inside the field
+                assert len(r) == 3 and slots[2] == first[2]  # and the third in its own slot
+    lost = [i for i, (kind, slot) in enumerate(kinds) if kind == "lost"]
+    assert len(lost) == 1 and kinds[lost[0]][1] == first[2] and ("found", first[2]) in kinds
+    assert not any(kind in ("new", "freed") for kind, _ in kinds[3:])
+    # out of view (frames 5 to 7) it forces no search; the frames where it shows again are searched
+    assert not any(searched[1:8]) and searched[-2] and not searched[-1]
+
+
 def test_tracker_keeps_robots_that_move_far_between_searches():
     """Robots stepping 2 um (4 px) a frame: a fit from the last position can slide onto the
     robot's outline; the tracker then looks for it around there instead of losing it."""
@@ -513,6 +546,40 @@ def test_one_fit_across_two_touching_robots_is_split_in_two(seed, monkeypatch):
     monkeypatch.setattr(tracking._RobotFinder, "_split_merged", lambda self, fitter, *fits: fits[:4])
     merged = detect(frame, cal)
     assert len(_match(robots, merged.robots_um)[0]) < len(robots)  # without the split: one is missed
+
+
+@pytest.mark.parametrize("contiguous", [True, False])
+def test_templates_are_placed_as_a_loop_over_the_robots_would(contiguous):
+    """Placing many fitted templates at once (overlapping ones accumulate, windows cut at the
+    frame's edges) gives what subtracting them one robot at a time does."""
+    from swarm_rl.rigs import tracking
+    rng = np.random.default_rng(3)
+    h, w = 64, 80
+    img = rng.normal(size=(h, w)).astype(np.float32)
+    if not contiguous:
+        img = np.asfortranarray(img)
+    fitter = tracking._TemplateFit(img, 6.0, 8)
+    c = np.r_[rng.uniform(10, 50, (6, 2)), [[2.3, 30.0], [78.6, 5.2], [40.0, -3.0], [40.0, 63.4]]]
+    c[1] = c[0] + [7.0, 2.0]  # overlapping windows
+    angle, amp = rng.uniform(-np.pi, np.pi, len(c)), rng.uniform(0.5, 1.5, len(c))
+    expected = img.copy()
+    p = 2 * fitter.pad + 1
+    for i in range(len(c)):  # one robot at a time: its sprite on the whole window, cut at the edges
+        ci = np.rint(c[i]).astype(int)
+        dx = fitter.u + np.float32(ci[0] - c[i, 0])
+        dy = fitter.v + np.float32(ci[1] - c[i, 1])
+        ca, sa = np.float32(np.cos(angle[i])), np.float32(np.sin(angle[i]))
+        tu, tv = dx * ca + dy * sa + fitter.pad, -dx * sa + dy * ca + fitter.pad
+        sprite = cv2.remap(fitter.template, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                           borderValue=0.0) * np.float32(amp[i]) * fitter.window
+        x0, y0 = ci[0] - fitter.pad, ci[1] - fitter.pad
+        ax, ay, bx, by = max(x0, 0), max(y0, 0), min(x0 + p, w), min(y0 + p, h)
+        expected[ay:by, ax:bx] -= sprite[ay - y0:by - y0, ax - x0:bx - x0]
+    got = img.copy(order="K")
+    fitter.subtract(got, c, angle, amp)
+    assert got.flags.c_contiguous == contiguous
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)
+    assert np.abs(got - img).max() > 0.1  # the templates were placed
 
 
 # ------------------------------------------------------------------------------ defocus
