@@ -57,7 +57,7 @@ PRESETS = {
               ObstaclesConfig.quick("obstacles", n_agents=6, rotation_episode_length=20,
                                     transport_episode_length=20, final_eval_steps=20,
                                     video_steps=10)),
-    "paper": ("The study: 30 robots, rotation (100 x 370 actions) and transport (200 000 "
+    "paper": ("The study: 30 robots, rotation (100 x 370 actions) and transport (60 000 "
               "actions) with perceived obstacles, 3 seeds each, 10 evaluation episodes.",
               ObstaclesConfig(transport_total_steps=TRANSPORT_DEFAULT_TRAIN.total_steps,
                               train=ROTATION_STUDY_TRAIN)),

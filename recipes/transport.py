@@ -54,9 +54,10 @@ PRESETS = {
                                                 checkpoint_every=20, histogram_every=10,
                                                 render_every=40, key_metric="performance",
                                                 ppo=_PPO))),
-    "default": ("The learning target's setup: 30 robots, tuned PPO, 200 episodes of up to 1000 "
-                "actions.",
-                TransportRecipeConfig(train=TRANSPORT_DEFAULT_TRAIN)),
+    "default": ("The learning target's setup: 30 robots, tuned PPO, 60 000 actions in episodes "
+                "of up to 1000 that end when every segment is within 6 um (success under both "
+                "criteria).",
+                TransportRecipeConfig(success="every", train=TRANSPORT_DEFAULT_TRAIN)),
     "paper": ("The authors' settings: 30 robots, one env, updates every 60 actions, their PPO, "
               "200 training episodes of about 1000 actions.",
               TransportRecipeConfig(train=TrainConfig(num_envs=1, steps_per_batch=60,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -52,6 +53,9 @@ class TransportStudyConfig(PolicyStudyConfig):
     """Study directory."""
     train_episode_length: int = 1000
     """Maximum actions per training episode."""
+    train_success: Literal["mean", "every"] = "every"
+    """Success criterion of the policy trained when no run is given (that of the default
+    transport preset); the evaluation uses the policy's own."""
 
     _COUNTS = (*PolicyStudyConfig._COUNTS, "density_episodes", "density_max_steps")
     _RULES = (("sizes", bool, "non-empty"), ("budgets", bool, "non-empty"))
@@ -89,7 +93,8 @@ def run(cfg: TransportStudyConfig) -> dict:
                              model_factory=SimModelFactory(), train=cfg.train,
                              n_agents=cfg.train_n_agents, episode_length=cfg.train_episode_length,
                              eval_steps=cfg.max_steps, sweep=cfg.sweep,
-                             retrain=cfg.sizes if cfg.retrain else ())
+                             retrain=cfg.sizes if cfg.retrain else (),
+                             env_options={"success": cfg.train_success})
     policy, options = load_run(run, expect={"task": "transport"})
     options = {k: v for k, v in options.items() if k not in ("task", "n_agents")}
 

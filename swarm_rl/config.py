@@ -300,11 +300,12 @@ ROTATION_DEFAULT_TRAIN = TrainConfig(num_envs=4, steps_per_batch=15, total_steps
 """The training of ``recipes/rotation.py default`` (100 episodes of 370 actions in 4 envs, tuned
 PPO), which the rotation studies train too."""
 
-TRANSPORT_DEFAULT_TRAIN = TrainConfig(num_envs=4, steps_per_batch=15, total_steps=200_000,
+TRANSPORT_DEFAULT_TRAIN = TrainConfig(num_envs=4, steps_per_batch=15, total_steps=60_000,
                                       checkpoint_every=20, histogram_every=20, render_every=100,
                                       key_metric="success_rate", ppo=PPOConfig(gamma=0.995))
-"""The training of ``recipes/transport.py default`` (200 episodes of up to 1000 actions; a longer
-horizon than rotation's, gamma 0.995), which the transport studies train too."""
+"""The training of ``recipes/transport.py default`` (60 000 actions over 4 envs: about 230
+training episodes of up to 1000 actions, most ending on success; a longer horizon than
+rotation's, gamma 0.995), which the transport studies train too."""
 
 ROTATION_STUDY_TRAIN = dataclasses.replace(ROTATION_DEFAULT_TRAIN, render_every=0)
 """The rotation studies' training: the default rotation preset's, without rendered frames (the

@@ -95,7 +95,8 @@ def train_run(run_dir: Path, *, task, make_env: Callable, train, reward: str = "
 
 def policy_run(study_dir: str | os.PathLike, run: str | os.PathLike | None, *, task,
                make_env: Callable, model_factory: Callable | None, train, n_agents: int,
-               episode_length: int, eval_steps: int, sweep, retrain: Sequence[int] = ()) -> Path:
+               episode_length: int, eval_steps: int, sweep, retrain: Sequence[int] = (),
+               env_options: Mapping[str, Any] | None = None) -> Path:
     """The run directory of a study's policy: ``run`` if given, else one trained by ``train_run``
     at ``n_agents`` robots into ``<study_dir>/policy`` (resumed if it exists), through
     ``swarm_rl.sweep.run_study`` with ``sweep`` (a ``SweepConfig``).
@@ -103,7 +104,8 @@ def policy_run(study_dir: str | os.PathLike, run: str | os.PathLike | None, *, t
     ``retrain``: swarm sizes at which a policy is also trained, into ``retrained-n<N>``, in the
     same sweep (their failures are left to the caller, which skips runs without a checkpoint).
     ``episode_length``: actions per training episode; ``eval_steps``: actions of the one
-    evaluation episode after each training. Raises RuntimeError if training the policy failed.
+    evaluation episode after each training; ``env_options``: further options of the training
+    envs (e.g. transport's ``success``). Raises RuntimeError if training the policy failed.
     """
     from swarm_rl.sweep import RunSpec, run_study
 
@@ -111,7 +113,7 @@ def policy_run(study_dir: str | os.PathLike, run: str | os.PathLike | None, *, t
         return RunSpec(name, train_run, dict(
             task=task, make_env=make_env, model_factory=model_factory,
             train=dataclasses.replace(train, progress=False), n_agents=n,
-            env_options={"max_steps": episode_length}, eval_episodes=1, eval_steps=eval_steps,
+            env_options={"max_steps": episode_length, **(env_options or {})}, eval_episodes=1, eval_steps=eval_steps,
             eval_envs=1))
 
     specs = ([] if run is not None else [spec("policy", n_agents)])
