@@ -17,6 +17,7 @@ own row already carries its spread over episodes.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -60,6 +61,17 @@ def read_study(study_dir: Path) -> tuple[str, list[dict]]:
     if not rows:
         raise ValueError(f"{study_dir / (found[0] + '.csv')} has no rows")
     return found[0], rows
+
+
+def _recipe(kind: str):
+    """The study's recipe module (for its PAPER reference points)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"_recipe_{kind}", Path(__file__).with_name(f"{kind}.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses resolve their annotations through it
+    spec.loader.exec_module(module)
+    return module
 
 
 def _number(text: str):
@@ -108,7 +120,8 @@ def run(cfg: OverSeedsConfig) -> list[dict]:
         series[label] = ([r[point] for r in sel], [r["normalised_mean"] for r in sel],
                          [r["normalised_std"] for r in sel])
     png = studies.plot_lines(out / f"{kind}.png", series, xlabel=xlabel, ylabel=ylabel,
-                             title=f"{kind.capitalize()} over policies", logx=kind == "scalability")
+                             title=f"{kind.capitalize()} over policies", logx=kind == "scalability",
+                             reference=(*_recipe(kind).PAPER, "paper"))
     head = f"{point}={{{point}:g}}" + (" ({series})" if kind == "scalability" else "")
     studies.print_rows(rows, head + ": normalised {normalised_mean:.3f} +- {normalised_std:.3f} "
                        "({normalised_n:g} policies), |omega| {abs_omega_mean_mean:.4g} "
