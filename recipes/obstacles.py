@@ -16,7 +16,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-
 from swarm_rl.config import (ROTATION_STUDY_TRAIN, TRANSPORT_DEFAULT_TRAIN, TrainingStudyConfig,
                              recipe_main)
 
@@ -114,7 +113,7 @@ def run(cfg: ObstaclesConfig) -> list[dict]:
     return summary
 
 
-main = recipe_main(PRESETS, "obstacles.py", run)  # parse the CLI (a preset, then overrides), then run it
+main = recipe_main(PRESETS, "obstacles.py", run)  # parse the CLI, then run
 
 if __name__ == "__main__":
     main(exit_on_error=True)

@@ -1,7 +1,8 @@
 """Combine a study's outputs over policies (training seeds): robustness or scalability study
 directories, one per policy, into the mean and spread over the policies at every point.
 
-    python recipes/robustness.py paper --run runs/studies/rotation-default-seed0 --study-dir runs/studies/robustness-seed0
+    python recipes/robustness.py paper --run runs/studies/rotation-default-seed0 \
+        --study-dir runs/studies/robustness-seed0
     ...                                  (the same for seeds 1 and 2)
     python recipes/over_seeds.py runs/studies/robustness-seed0 runs/studies/robustness-seed1 \
         runs/studies/robustness-seed2 --out runs/studies/robustness-over-seeds

@@ -18,7 +18,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-
 from swarm_rl.config import (QUICK_STUDY_TRAIN, ROTATION_STUDY_TRAIN, TrainingStudyConfig,
                              recipe_main)
 
@@ -107,7 +106,7 @@ def run(cfg: RewardComparisonConfig) -> list[dict]:
     return summary
 
 
-main = recipe_main(PRESETS, "reward_comparison.py", run)  # parse the CLI (a preset, then overrides), then run it
+main = recipe_main(PRESETS, "reward_comparison.py", run)  # parse the CLI, then run
 
 if __name__ == "__main__":
     main(exit_on_error=True)

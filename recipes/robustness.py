@@ -18,7 +18,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
-
 from swarm_rl.config import ROTATION_STUDY_TRAIN, PolicyStudyConfig, recipe_main
 
 PAPER = ((0.0, 0.2, 0.5, 0.7, 1.0), (1.0, 1.0, 0.3, 0.0, 0.0))
@@ -108,7 +107,7 @@ def run(cfg: RobustnessConfig) -> list[dict]:
     return rows
 
 
-main = recipe_main(PRESETS, "robustness.py", run)  # parse the CLI (a preset, then overrides), then run it
+main = recipe_main(PRESETS, "robustness.py", run)  # parse the CLI, then run
 
 if __name__ == "__main__":
     main(exit_on_error=True)

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-
 from swarm_rl.config import ROTATION_STUDY_TRAIN, PolicyStudyConfig, recipe_main
 
 PAPER = ((9, 20, 35), (0.5, 1.0, 1.0))
@@ -53,7 +52,8 @@ PRESETS = {
               ScalabilityConfig(train=ROTATION_STUDY_TRAIN)),
 }
 
-ROW_LINE = "N={n_agents}{how}: |omega| {abs_omega_mean:.4g} -> {normalised:.3f}, touching {touching:.1f} robots"
+ROW_LINE = ("N={n_agents}{how}: |omega| {abs_omega_mean:.4g} -> {normalised:.3f}, touching "
+            "{touching:.1f} robots")
 """What the recipe prints per swarm size (``how``: whether retrained there)."""
 
 
@@ -124,7 +124,7 @@ def run(cfg: ScalabilityConfig) -> list[dict]:
     return rows + retrained
 
 
-main = recipe_main(PRESETS, "scalability.py", run)  # parse the CLI (a preset, then overrides), then run it
+main = recipe_main(PRESETS, "scalability.py", run)  # parse the CLI, then run
 
 if __name__ == "__main__":
     main(exit_on_error=True)

@@ -168,7 +168,7 @@ def run(cfg: TransportStudyConfig) -> dict:
     return {"size": size_rows, "budget": budget_rows, "strategy": strategy_rows}
 
 
-main = recipe_main(PRESETS, "transport_study.py", run)  # parse the CLI (a preset, then overrides), then run it
+main = recipe_main(PRESETS, "transport_study.py", run)  # parse the CLI, then run
 
 if __name__ == "__main__":
     main(exit_on_error=True)

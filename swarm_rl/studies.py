@@ -113,8 +113,8 @@ def policy_run(study_dir: str | os.PathLike, run: str | os.PathLike | None, *, t
         return RunSpec(name, train_run, dict(
             task=task, make_env=make_env, model_factory=model_factory,
             train=dataclasses.replace(train, progress=False), n_agents=n,
-            env_options={"max_steps": episode_length, **(env_options or {})}, eval_episodes=1, eval_steps=eval_steps,
-            eval_envs=1))
+            env_options={"max_steps": episode_length, **(env_options or {})}, eval_episodes=1,
+            eval_steps=eval_steps, eval_envs=1))
 
     specs = ([] if run is not None else [spec("policy", n_agents)])
     specs += [spec(f"retrained-n{n}", n) for n in retrain]

@@ -72,29 +72,27 @@ def test_evaluate_counts_episodes_and_renders_the_first():
     assert 0 <= result.summary()["reward"] <= 1
 
 
-class _UnequalEpisodes:
-    """A stand-in env whose env 0 runs episodes of 2 actions and env 1 of 9; counts steps."""
+def _unequal_episodes_env():
+    """A stand-in env whose env 0 runs episodes of 2 actions and env 1 of 9; counts its steps."""
+    env = make_standin_env(num_envs=2, seed=0, episode_length=100)
+    env.steps_taken = 0
+    step = env._step
 
-    def __new__(cls):
-        env = make_standin_env(num_envs=2, seed=0, episode_length=100)
-        env.steps_taken = 0
-        step = env._step
+    def _step(td):
+        out = step(td)
+        env.steps_taken += 1
+        done = (env._count.reshape(-1) >= torch.tensor([2, 9])).reshape(2, 1)
+        out.set("truncated", done)
+        out.set("done", done.clone())
+        return out
 
-        def _step(td):
-            out = step(td)
-            env.steps_taken += 1
-            done = env._count.reshape(-1) >= torch.tensor([2, 9])
-            out.set("truncated", done.reshape(2, 1))
-            out.set("done", done.reshape(2, 1).clone())
-            return out
-
-        env._step = _step
-        return env
+    env._step = _step
+    return env
 
 
 def test_evaluate_keeps_every_env_busy_and_counts_the_first_episodes_started():
     torch.manual_seed(0)
-    env = _UnequalEpisodes()
+    env = _unequal_episodes_env()
     result = evaluate(make_policy(10), env, episodes=4, max_steps=50)
     # episodes 0 (env 0), 1 (env 1), then 2 and 3 in env 0 while env 1 is still in episode 1:
     # the long episode is counted (it started second), and the call ends when it ends
