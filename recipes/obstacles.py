@@ -39,6 +39,9 @@ class ObstaclesConfig(TrainingStudyConfig):
     """Actions per rotation training episode."""
     transport_episode_length: int = 1000
     """Maximum actions per transport training episode."""
+    transport_success: Literal["mean", "every"] = "every"
+    """Success rule of transport (``every``: each rod segment within 6 um, which implies ``mean``'s
+    centre-and-angle rule; the default transport preset's)."""
     transport_total_steps: int | None = None
     """Training budget of transport (env steps); None = the same as rotation's total_steps."""
     video_steps: int = 400
@@ -75,14 +78,14 @@ def run(cfg: ObstaclesConfig) -> list[dict]:
         layout = cfg.rotation_layout if task == "rotation" else cfg.transport_layout
         length = cfg.rotation_episode_length if task == "rotation" else cfg.transport_episode_length
         train = replace(cfg.train, progress=False)
-        if task == "transport":  # the transport recipe's discount and budget
+        options = {"max_steps": length, "obstacles": layout, "obstacle_vision": cfg.obstacle_vision}
+        if task == "transport":  # the transport recipe's success rule, discount and budget
+            options["success"] = cfg.transport_success
             train = replace(train, ppo=replace(train.ppo, gamma=0.995), key_metric="performance",
                             total_steps=cfg.transport_total_steps or train.total_steps)
         return RunSpec(f"{task}-{layout}-seed{seed}", studies.train_run, dict(
             task=task_class(task), make_env=make_env, model_factory=SimModelFactory(),
-            train=train, seed=seed, n_agents=cfg.n_agents,
-            env_options={"max_steps": length, "obstacles": layout,
-                         "obstacle_vision": cfg.obstacle_vision},
+            train=train, seed=seed, n_agents=cfg.n_agents, env_options=options,
             eval_episodes=cfg.final_eval_episodes, eval_steps=cfg.final_eval_steps,
             eval_envs=cfg.final_eval_envs, video_steps=cfg.video_steps, layout=layout))
 

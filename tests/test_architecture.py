@@ -15,11 +15,15 @@ def test_core_contract_lists_every_core_module():
     config = tomllib.loads((ROOT / "pyproject.toml").read_text())
     contracts = config["tool"]["importlinter"]["contracts"]
     core = next(c for c in contracts if c["name"].startswith("The core never imports"))
-    modules = {"swarm_rl"} | {f"swarm_rl.{p.stem}" for p in (ROOT / "swarm_rl").glob("*.py")
-                              if p.stem != "__init__"}
+    modules = {f"swarm_rl.{p.stem}" for p in (ROOT / "swarm_rl").glob("*.py") if p.stem != "__init__"}
     missing = modules - set(core["source_modules"])
     assert not missing, f"add {sorted(missing)} to the core contract in pyproject.toml"
     assert set(core["forbidden_modules"]) == {"swarm_rl.envs", "swarm_rl.rigs"}
+    # the package root has a contract of its own: as a package it would take in envs and rigs
+    root = next(c for c in contracts if c["name"].startswith("The package root"))
+    assert root["source_modules"] == ["swarm_rl"] and root["as_packages"] is False
+    assert set(root["forbidden_modules"]) == {"swarm_rl.envs", "swarm_rl.envs.**", "swarm_rl.rigs",
+                                              "swarm_rl.rigs.**"}
 
 
 def test_test_modules_have_unique_basenames():

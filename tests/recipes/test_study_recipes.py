@@ -103,5 +103,7 @@ def test_obstacles_quick(recipe, tmp_path):
     config = json.loads((tmp_path / "rotation-wall_close-seed0" / "config.json").read_text())
     assert config["env_options"]["obstacles"] == "wall_close"
     assert config["env_options"]["obstacle_vision"] is True
+    transport_config = json.loads((tmp_path / "transport-random-seed0" / "config.json").read_text())
+    assert transport_config["env_options"]["success"] == "every"  # the transport preset's rule
     assert len(_rows(tmp_path / "obstacles.csv")) == 2
     _png(tmp_path / "learning_curves.png")
