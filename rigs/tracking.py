@@ -253,7 +253,7 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     lo_hi = cv2.minMaxLoc(img)[:2]
     if memory is not None:
         memory.clear()
-    unreadable = _unreadable(img, full, lo_hi)
+    unreadable = _unreadable(img, full, lo_hi, frame)
     if unreadable:
         return _warn_all(Detections.empty((unreadable,)))
     bg = _background(img, cfg)
@@ -338,9 +338,24 @@ def _warn_all(det: Detections) -> Detections:
     return det
 
 
-def _unreadable(img: np.ndarray, full: float | None, lo_hi: tuple[float, float] | None = None) -> str | None:
+def _sparse_median(frame: np.ndarray) -> float:
+    """The median of every 7th pixel of every 7th row (np.median's value; from a histogram for
+    integer frames, several times faster)."""
+    sample = frame[::7, ::7]
+    if frame.dtype.kind != "u":
+        return float(np.median(sample))
+    cum = np.cumsum(np.bincount(sample.ravel()))
+    n = int(cum[-1])
+    lo, hi = np.searchsorted(cum, [(n - 1) // 2, n // 2], side="right")  # the middle order statistics
+    return 0.5 * (float(lo) + float(hi))
+
+
+def _unreadable(img: np.ndarray, full: float | None, lo_hi: tuple[float, float] | None = None,
+                frame: np.ndarray | None = None) -> str | None:
+    """Why a frame (img: float32 (H, W); ``frame``: the frame as given, if at hand) cannot be
+    read (black, constant, saturated), or None."""
     lo, hi = cv2.minMaxLoc(img)[:2] if lo_hi is None else lo_hi
-    med = float(np.median(img[::7, ::7]))
+    med = _sparse_median(img if frame is None else frame)
     if full is not None and med <= 0.01 * full:
         return f"black frame (median {med:g} of {full:g}): no detections (light off or shutter closed?)"
     if full is None and hi <= 0:
@@ -598,7 +613,9 @@ class _RobotFinder:
             c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
         cc = cv2.filter2D(half, -1, kc, borderType=cv2.BORDER_REPLICATE)
         cs = cv2.filter2D(half, -1, ks, borderType=cv2.BORDER_REPLICATE)
-        score = (c0 + cv2.magnitude(cc, cs)) * np.float32(1.0 / ideal)
+        score = cv2.magnitude(cc, cs)
+        np.add(c0, score, out=score)
+        score *= np.float32(1.0 / ideal)
         peak = cv2.dilate(score, np.ones((3, 3), np.uint8))
         peak = cv2.compare(score, peak, cv2.CMP_GE)
         peak &= cv2.compare(score, self.cfg.min_score, cv2.CMP_GE)
@@ -1361,14 +1378,23 @@ class _TemplateFit:
         t *= own.astype(np.float32)[:, None]
         return t
 
-    def _minus_partners(self, s, c, angle, amp, partners) -> np.ndarray:
-        """(K, M) samples s minus every robot's partners' templates seen from its grid."""
+    @staticmethod
+    def _partner_rows(partners: np.ndarray):
+        """(rows, p, has) of a partner table (K, P): the robots with a partner in each column
+        (``has``, one index array a column), and those rows and their partners, all columns
+        concatenated (what :meth:`_minus_partners` reads at every step of a fit)."""
         has = [np.flatnonzero(col >= 0) for col in partners.T]  # over the partner columns, two at most
         rows = np.concatenate(has)
+        p = np.concatenate([col[h] for col, h in zip(partners.T, has)])
+        return rows, p, has
+
+    def _minus_partners(self, s, c, angle, amp, partner_rows) -> np.ndarray:
+        """(K, M) samples s minus every robot's partners' templates seen from its grid
+        (``partner_rows``: :meth:`_partner_rows` of the partner table)."""
+        rows, p, has = partner_rows
         s = s.copy()
         if len(rows) == 0:
             return s
-        p = np.concatenate([col[h] for col, h in zip(partners.T, has)])
         t = self._own_at(c[rows], angle[rows], c[p], angle[p], amp[p])  # all the columns at once
         at = 0
         for h in has:  # the columns in turn: a row is in each at most once
@@ -1446,13 +1472,14 @@ class _TemplateFit:
         c0, a0 = (c.copy(), angle.copy()) if self._own_pose is None or not add_own else (
             np.asarray(self._own_pose[0], np.float64), np.asarray(self._own_pose[1], np.float64))
         scale_d = np.ones((k, 5))  # the Jacobian's amplitude factors [1, 1, amp, amp, amp]
+        partner_rows = None if partners is None else self._partner_rows(partners)
         w = None  # the window's weights times the robust ones (K, M); None: the window's alone
         for it in range(iterations):
             s = self._sample(c, angle) if it > 0 or sample is None else sample
             if own is not None:  # the robot's own template was taken out with the others: put it back
                 s = s + self._own_at(c, angle, c0, a0, own)
             if partners is not None:
-                s = self._minus_partners(s, c, angle, amp, partners)
+                s = self._minus_partners(s, c, angle, amp, partner_rows)
             sf = s
             if w is None:  # the first step: every robot has the same normal matrix (amplitude 1)
                 rhs = ((sf * win) @ j).astype(np.float64)
@@ -1484,7 +1511,7 @@ class _TemplateFit:
         if own is not None:
             s = s + self._own_at(c, angle, c0, a0, own)
         if partners is not None:
-            s = self._minus_partners(s, c, angle, amp, partners)
+            s = self._minus_partners(s, c, angle, amp, partner_rows)
         sv = s[:, m]
         sv = sv - sv.mean(axis=1, keepdims=True)
         ncc = (sv @ tv_) / np.maximum(np.sqrt((sv * sv).sum(axis=1) * (tv_ @ tv_)), 1e-12)

@@ -115,6 +115,21 @@ def test_saturated_and_dark_frames_warn():
         assert len(detect(dark, CAL).robots_um) == 0
 
 
+@pytest.mark.parametrize("dtype,top", [(np.uint8, 256), (np.uint16, 65536), (np.float32, 1.0)])
+def test_the_frame_tests_median_is_numpys(dtype, top):
+    # the black / saturated tests read the median of a sparse sample: integer frames take it
+    # from a histogram, which must give np.median's value (odd and even counts, ties, one value)
+    from swarm_rl.rigs.tracking import _sparse_median
+
+    rng = np.random.default_rng(3)
+    for shape in [(1024, 1024), (7, 8), (15, 15), (100, 3), (1, 1)]:
+        for constant in (False, True):
+            frame = (rng.random(shape) * top).astype(dtype)
+            if constant:
+                frame[:] = frame.flat[0]
+            assert _sparse_median(frame) == float(np.median(frame[::7, ::7]))
+
+
 def test_float_frames_work():
     cam = MicroscopeCamera(CAL, SHAPE, seed=0)
     robots = np.array([[0.0, 0.0, 0.3]])
