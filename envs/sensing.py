@@ -438,14 +438,24 @@ def _check_world_count(name, a, n_worlds):
         raise ValueError(f"{name} has {a.shape[0]} worlds (dim 0) but robots has {n_worlds}")
 
 
+def _check_count(name, value, low):
+    """An int (not a bool) >= low, else TypeError / ValueError naming it."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+
+
+def _check_number(name, value, inside, what):
+    """A real number (not a bool) for which ``inside(value)`` holds, else ValueError: ``name``
+    must be ``what``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not inside(value):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+
+
 def _bead_geometry(rod_length_um, n_beads):
-    if isinstance(n_beads, bool) or not isinstance(n_beads, numbers.Integral):
-        raise TypeError(f"n_beads must be an int, got {type(n_beads).__name__}")
-    if n_beads < 2:
-        raise ValueError(f"n_beads must be >= 2, got {n_beads}")
-    if (isinstance(rod_length_um, bool) or not isinstance(rod_length_um, numbers.Real)
-            or not 0.0 < rod_length_um < math.inf):
-        raise ValueError(f"rod_length_um must be a finite number > 0, got {rod_length_um!r}")
+    _check_count("n_beads", n_beads, 2)
+    _check_number("rod_length_um", rod_length_um, lambda v: 0.0 < v < math.inf, "a finite number > 0")
     return float(rod_length_um) / (n_beads - 1)
 
 
@@ -458,13 +468,9 @@ def _robots_rods(robots, rods):
 
 
 def _check_cones(cones, cone_angle):
-    if isinstance(cones, bool) or not isinstance(cones, numbers.Integral):
-        raise TypeError(f"cones must be an int, got {type(cones).__name__}")
-    if cones < 1:
-        raise ValueError(f"cones must be >= 1, got {cones}")
-    if (isinstance(cone_angle, bool) or not isinstance(cone_angle, numbers.Real)
-            or not 0.0 < cone_angle <= MAX_CONE_ANGLE):
-        raise ValueError(f"cone_angle must be a number in (0, 2*pi + 0.01] rad, got {cone_angle!r}")
+    _check_count("cones", cones, 1)
+    _check_number("cone_angle", cone_angle, lambda v: 0.0 < v <= MAX_CONE_ANGLE,
+                  "a number in (0, 2*pi + 0.01] rad")
 
 
 def _present_mask(present, robots):
