@@ -26,7 +26,6 @@ from swarm_rl.envs.forces import (
     cell_coords,
     cell_key,
     drive_force,
-    friction_clip,
     friction_converged,
     friction_newton,
     friction_tolerance,
@@ -167,8 +166,14 @@ def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0, phi):
         for m in range(n_touch):
             z = zeta * (u_rob[m] - u)
             c = cap[m]
-            n_stick += 1 if (z <= c) & (z >= -c) else 0
-            z = friction_clip(z, c)
+            # forces.friction_clip with the sticking count, as branches (the lock-step kernel's
+            # lanes take it branch-free; one world at a time, branches are fewer instructions)
+            if z > c:
+                z = c
+            elif z < -c:
+                z = -c
+            else:
+                n_stick += 1
             phi[m] = z
             s += z
         h = zpar * u - a_force - s
