@@ -1008,13 +1008,12 @@ class _RobotFinder:
             failed = np.flatnonzero(~n_ok) if focus.all() else np.zeros(0, np.int64)
             n_c, n_cap, n_amp, n_q = n_c[n_ok], n_cap[n_ok], n_amp[n_ok], n_q[n_ok]
             fitter.subtract(residual, n_c, n_cap, n_amp)
-            # candidates that failed alone next to each other: robots too close for one template each
-            g_c, g_cap, g_amp, g_q = self._fit_groups(residual, fitter, new[failed], support_new[failed],
-                                                      np.concatenate([c_fit, n_c]))
-            if len(g_c):
-                fitter.subtract(residual, g_c, g_cap, g_amp)
-                n_c, n_cap = np.concatenate([n_c, g_c]), np.concatenate([n_cap, g_cap])
-                n_amp, n_q = np.concatenate([n_amp, g_amp]), np.concatenate([n_q, g_q])
+            # candidates that failed: robots beside their peaks, as where two touching robots' caps face
+            s_c, s_cap, s_amp, s_q = self._fit_rings(residual, new[failed], np.concatenate([c_fit, n_c]))
+            if len(s_c):
+                fitter.subtract(residual, s_c, s_cap, s_amp)
+                n_c, n_cap = np.concatenate([n_c, s_c]), np.concatenate([n_cap, s_cap])
+                n_amp, n_q = np.concatenate([n_amp, s_amp]), np.concatenate([n_q, s_q])
             if len(n_c) == 0:
                 break
             c_fit, cap_fit = np.concatenate([c_fit, n_c]), np.concatenate([cap_fit, n_cap])
@@ -1036,58 +1035,30 @@ class _RobotFinder:
         self.last_residual = residual  # the frame minus the templates of the robots returned
         return c_fit, cap_fit, amp, quality
 
-    def _fit_groups(self, residual, fitter: "_TemplateFit", cand, support, found):
-        """Joint fits of tight groups: candidates (C, 2) px on ``residual`` (the frame minus the
-        robots ``found`` (F, 2) so far) whose one-template fits failed and that lie in groups of
-        two or three within 2.6 radii of each other (the matched filter puts one peak between two
-        touching robots whose caps face each other, or peaks pulled towards each other): each
-        group's templates are fitted together (every robot on the residual minus the others'
-        current templates, iterated) and the robots that pass the usual tests are kept.
-        -> (c (G, 2), cap angle (G,), amp (G,), quality (G,)) of the robots found."""
+    def _fit_rings(self, residual, cand, found):
+        """Fits seeded around the candidates (C, 2) px whose own fits failed: where two touching
+        robots' caps face each other the matched filter puts its peak on the dark pair, a radius
+        or more off either robot, too far for a fit from the peak to reach the robot it belongs
+        to. Seeds a radius from each candidate in ``_RING_DIRECTIONS`` (not within 1.4 radii of a
+        robot found) are fitted on ``residual`` (the frame minus the robots ``found`` (F, 2) so
+        far); the accepted fits clear of those robots are kept, the best of each cluster.
+        -> (c (S, 2), cap angle (S,), amp (S,), quality (S,))."""
         r = self.r
         none = np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0)
-        if len(cand) < 2:
+        if len(cand) == 0:
             return none
-        pairs = cKDTree(cand).query_pairs(2.6 * r, output_type="ndarray")
-        if len(pairs) == 0:
+        e = r * np.stack([np.cos(_RING_DIRECTIONS), np.sin(_RING_DIRECTIONS)], -1)
+        seeds = (cand[:, None, :] + e[None]).reshape(-1, 2)
+        if len(found):  # a robot is two radii from those found: seeds nearer them than 1.4 miss it
+            seeds = seeds[cKDTree(found).query(seeds, k=1)[0] > _RING_CLEAR * r]
+        if len(seeds) == 0:
             return none
-        # groups of at most three, the closest pairs joined first (a chain along a packed row
-        # splits into its tightest pairs and triples)
-        d = np.hypot(*(cand[pairs[:, 0]] - cand[pairs[:, 1]]).T)
-        group, count = list(range(len(cand))), [1] * len(cand)  # each candidate's group, each group's size
-        for i, j in pairs[np.argsort(d, kind="stable")].tolist():  # over close pairs of failed candidates, few
-            gi, gj = group[i], group[j]
-            if gi != gj and count[gi] + count[gj] <= 3:
-                group = [gi if g == gj else g for g in group]
-                count[gi], count[gj] = count[gi] + count[gj], 0
-        group = np.array(group)
-        labels, size = np.unique(group, return_counts=True)
-        members = [np.flatnonzero(group == g) for g in labels[size >= 2]]
-        if not members:
-            return none
-        idx = np.concatenate(members)
-        partners = np.full((len(idx), 2), -1, np.int64)  # each robot's group mates, in idx's order
-        at = 0
-        for m in members:  # over groups, few
-            for a in range(len(m)):
-                mates = [at + b for b in range(len(m)) if b != a]
-                partners[at + a, :len(mates)] = mates
-            at += len(m)
-        seeds = cand[idx]
-        fit_g = _TemplateFit(residual, r, self.pad, blur=self.blur)
-        c, cap, amp, ncc = fit_g.fit(seeds, self._cap_guess(residual, seeds), iterations=4, partners=partners)
-        # four steps tell some non-robots apart: the others go on with the group mates that are left
-        hopeful = ((ncc >= self.cfg.min_match - 0.25) & (amp > 0.2) & (amp < 4.0)
-                   & (np.hypot(*(c - seeds).T) < 2.0 * r))
-        if not hopeful.any():
-            return none
-        renum = np.cumsum(hopeful) - 1
-        partners = np.where(partners >= 0, np.where(hopeful[np.maximum(partners, 0)],
-                                                    renum[np.maximum(partners, 0)], -1), -1)[hopeful]
-        seeds, idx = seeds[hopeful], idx[hopeful]
-        c, cap, amp, ncc = fit_g.fit(c[hopeful], cap[hopeful], iterations=4, partners=partners)
-        # seeds sit up to a radius off their robot (between the two): allow 1.5 radii of travel
-        ok, quality = self._accept(c, cap, amp, ncc, seeds, support[idx], max_move=1.5 * r)
+        fit_s = _TemplateFit(residual, r, self.pad, blur=self.blur)
+        c, cap, amp, ncc = fit_s.fit(seeds, self._cap_guess(residual, seeds), iterations=2)
+        hopeful = ncc >= self.cfg.min_match - 0.25  # (as in _fit_accept: drop most non-robots early)
+        seeds = seeds[hopeful]
+        c, cap, amp, ncc = fit_s.fit(c[hopeful], cap[hopeful], iterations=4, sample=fit_s.last_sample[hopeful])
+        ok, quality = self._accept(c, cap, amp, ncc, seeds, self._score_at(self.dev, c), max_move=1.5 * r)
         if len(found):
             ok &= cKDTree(found).query(c, k=1)[0] > _EXCLUSION * r
         keep = np.flatnonzero(ok)
@@ -1208,6 +1179,8 @@ def _shifted_kernels(r: float, blur: float = 0.0) -> tuple[np.ndarray, int]:
 _DENSE_REACH = 2.6  # blurred crowds: fits are seeded this many radii around the robots found
 _SPLIT_NCC = 0.93  # a crowded robot fitted this poorly on the frame minus its neighbours may be two
 _SPLIT_DIRECTIONS = np.arange(4) * (np.pi / 4)  # the axes along which such a fit is split in two
+_RING_DIRECTIONS = np.arange(8) * (np.pi / 4)  # where an unexplained candidate's robot is looked for
+_RING_CLEAR = 1.4  # ... and not nearer a robot found than this many radii
 _BLUR_FAMILY = np.arange(1.0, 6.01, 0.5)  # template blurs (px) a frame's blur is read against
 _EXCLUSION = 1.5  # two robots are never closer than this many radii (they would overlap)
 _REVEAL = 3.5  # a robot taken out of the residual reveals what it hid within this many radii
