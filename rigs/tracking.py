@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import warnings
 from dataclasses import dataclass, field, fields
 
@@ -138,8 +139,9 @@ class Detections:
 
 
 # ====================================================================================== frames
-def _as_frame(frame) -> tuple[np.ndarray, float | None]:
-    """Validate a frame -> (float32 (H, W), full scale of its dtype or None for floats)."""
+def _as_frame(frame, work: "_Buffers | None" = None) -> tuple[np.ndarray, float | None]:
+    """Validate a frame -> (float32 (H, W), full scale of its dtype or None for floats); an
+    integer frame is converted into ``work``'s buffer, if given."""
     if not isinstance(frame, np.ndarray):
         raise TypeError(f"frame must be a numpy array (H, W), got {type(frame).__name__}")
     if frame.ndim != 2:
@@ -155,7 +157,11 @@ def _as_frame(frame) -> tuple[np.ndarray, float | None]:
         full = None
     else:
         raise TypeError(f"frame dtype must be uint8, uint16, float32 or float64, got {frame.dtype}")
-    img = frame.astype(np.float32, copy=False)
+    if work is not None and frame.dtype != np.float32:
+        img = work.get("img", frame.shape)
+        np.copyto(img, frame, casting="unsafe")  # (as astype: exact for uint8 and uint16)
+    else:
+        img = frame.astype(np.float32, copy=False)
     if full is None and not np.isfinite(img).all():
         bad = int((~np.isfinite(img)).sum())
         raise ValueError(f"frame contains {bad} NaN or inf pixels")
@@ -182,9 +188,10 @@ def _poly_gram(h: int, w: int, gh: int, gw: int, deg: int) -> np.ndarray:
     return gram
 
 
-def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
+def _background(img: np.ndarray, cfg: TrackingConfig, dst: np.ndarray | None = None) -> np.ndarray | None:
     """Smooth illumination (H, W) float32: a polynomial fitted to a block-averaged image with
-    outlier rejection (robots and rods are the outliers). None when no fit is possible."""
+    outlier rejection (robots and rods are the outliers), written into ``dst`` if given. None
+    when no fit is possible."""
     h, w = img.shape
     b = cfg.background_block_px
     gh, gw = max(h // b, 1), max(w // b, 1)
@@ -213,8 +220,7 @@ def _background(img: np.ndarray, cfg: TrackingConfig) -> np.ndarray | None:
         return None
     # evaluate on the block grid, then interpolate: the polynomial is smooth on that scale
     bg_low = (basis @ coef).reshape(gh, gw).astype(np.float32)
-    bg = cv2.resize(bg_low, (w, h), interpolation=cv2.INTER_LINEAR)
-    return bg
+    return cv2.resize(bg_low, (w, h), dst=dst, interpolation=cv2.INTER_LINEAR)
 
 
 # ====================================================================================== detect
@@ -230,19 +236,21 @@ def detect(frame, calibration: Calibration, config: TrackingConfig | None = None
     no detections and a :class:`TrackingWarning`; doubtful detections are kept with a low
     quality and warned about. Malformed frames raise TypeError/ValueError.
     """
-    return _detect(frame, calibration, config)
+    return _detect(frame, calibration, config, work=_thread_buffers())
 
 
 def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
-            memory: "_SearchMemory | None" = None) -> Detections:
+            memory: "_SearchMemory | None" = None, work: "_Buffers | None" = None) -> Detections:
     """:func:`detect`; ``memory`` (if given) keeps what the frames fitted locally until the next
-    search need (the illumination, the rods, the dark spots nothing explains)."""
+    search need (the illumination, the rods, the dark spots nothing explains); ``work``: the
+    frame-sized work arrays to reuse (the memory keeps the illumination, so a tracker's memory
+    and buffers go together)."""
     cfg = TrackingConfig() if config is None else config
     if not isinstance(cfg, TrackingConfig):
         raise TypeError(f"config must be a TrackingConfig, got {type(cfg).__name__}")
     if not isinstance(calibration, Calibration):
         raise TypeError(f"calibration must be a Calibration, got {type(calibration).__name__}")
-    img, full = _as_frame(frame)
+    img, full = _as_frame(frame, work)
     r_px = 0.5 * cfg.robot_diameter_um / calibration.um_per_px
     if r_px < 2.0:
         raise ValueError(f"robots are {2 * r_px:.1f} px across at {calibration.um_per_px} um/px: "
@@ -256,11 +264,11 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
     unreadable = _unreadable(img, full, lo_hi, frame)
     if unreadable:
         return _warn_all(Detections.empty((unreadable,)))
-    bg = _background(img, cfg)
+    bg = _background(img, cfg, None if work is None else work.get("bg", (h, w)))
     if bg is None or not cv2.minMaxLoc(bg)[0] > 1e-6 * (full or cv2.minMaxLoc(np.abs(img))[1]):
         return _warn_all(Detections.empty(("the illumination could not be estimated (dark or "
                                            "uneven frame): no detections",)))
-    dev = cv2.divide(img, bg)
+    dev = cv2.divide(img, bg, dst=None if work is None else work.get("dev", (h, w)))
     dev -= np.float32(1.0)
     messages: list[str] = []
     if full is not None:
@@ -268,17 +276,17 @@ def _detect(frame, calibration: Calibration, config: TrackingConfig | None,
                if lo_hi[1] >= full else 0.0)
         if sat > 0.01:
             messages.append(f"{100 * sat:.1f}% of the pixels are saturated: lower the exposure")
-    finder = _RobotFinder(dev, r_px, cfg)
+    finder = _RobotFinder(dev, r_px, cfg, work=work)
     c_px, quality = finder.find()
     blur_msg = _blur_message(finder.blur_px, finder.blur, calibration.um_per_px)
     if blur_msg:
         messages.append(blur_msg)
-    dark = _dark_regions(dev, c_px, r_px, cfg, calibration, finder.half)
+    dark = _dark_regions(dev, c_px, r_px, cfg, calibration, finder.half, work)
     if finder.blur and len(c_px):  # blurred crowds: robots the matched filter missed, off the rods
         more, more_q = finder.crowd_fits(c_px, lambda c: _off_rods(c, dark[0], r_px, cfg, calibration))
         if len(more):
             c_px, quality = np.concatenate([c_px, more]), np.concatenate([quality, more_q])
-            again = _dark_regions(dev, c_px, r_px, cfg, calibration, finder.half)  # the rods with those left out
+            again = _dark_regions(dev, c_px, r_px, cfg, calibration, finder.half, work)  # the rods with those left out
             if len(again[0]) >= len(dark[0]):
                 dark = again
     rods_px, rod_q, bubbles, rod_msgs, bubble_msgs = dark
@@ -372,6 +380,35 @@ def _unreadable(img: np.ndarray, full: float | None, lo_hi: tuple[float, float] 
 _SAMPLE = 4  # the sparse check of a locally fitted frame reads every 4th pixel of every 4th row
 _NEW_DARK = 0.3  # darkness of a sampled pixel that only a robot, a rod or a known dark spot explains
 _GAIN_TOLERANCE = 0.1  # the illumination may change by this much between searches (else: search)
+
+
+class _Buffers:
+    """Frame-sized work arrays of a search, kept for the next one: the operating system hands a
+    fresh multi-megabyte array over page by page as it is first written (some 3000 page faults,
+    a quarter of a 200-robot search's time, when every search allocated its own). One set per
+    :class:`Tracker` (its memory keeps the illumination buffer between searches) and one per
+    thread for :func:`detect`; nothing a search returns points into them."""
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
+        """The buffer ``name`` of that shape and dtype (new if it was another; contents undefined)."""
+        a = self._arrays.get(name)
+        if a is None or a.shape != tuple(shape) or a.dtype != dtype:
+            a = self._arrays[name] = np.empty(shape, dtype)
+        return a
+
+
+_THREAD = threading.local()
+
+
+def _thread_buffers() -> _Buffers:
+    """This thread's buffers for :func:`detect` (calls in other threads get their own)."""
+    work = getattr(_THREAD, "buffers", None)
+    if work is None:
+        work = _THREAD.buffers = _Buffers()
+    return work
 
 
 class _SearchMemory:
@@ -586,8 +623,9 @@ class _RobotFinder:
     passes, never over pixels."""
 
     def __init__(self, dev: np.ndarray, r_px: float, cfg: TrackingConfig,
-                 residual: np.ndarray | None = None):
+                 residual: np.ndarray | None = None, work: "_Buffers | None" = None):
         self.dev, self.r, self.cfg = dev, r_px, cfg
+        self.work = work  # frame-sized work arrays to reuse (a search's), or None
         self.pad = int(math.ceil(r_px + 2))
         self.blur = _blur_px(cfg, r_px)  # the template's blur, px (0: the generic one)
         # local mode (:meth:`find_from`): ``dev`` holds the frame only in patches around the robots,
@@ -603,22 +641,27 @@ class _RobotFinder:
         h, w = img.shape
         if half is None:
             half = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        # the whole frame's search writes into the search's buffers (a region's allocates)
+        buf = (lambda name, dtype=np.float32: None) if self.work is None or half is not self.half else (
+            lambda name, dtype=np.float32: self.work.get(name, half.shape, dtype))
         k0, kc, ks, ideal, raw0, mean0 = _steerable_kernels(0.5 * self.r, 0.5 * self.blur)
         if np.count_nonzero(raw0) < 0.5 * raw0.size:
             # the zero-mean kernel's correlation as the raw kernel's (its zeros skipped: cheaper)
             # minus the mean times the box sum
-            box = cv2.boxFilter(half, -1, k0.shape[::-1], normalize=False, borderType=cv2.BORDER_REPLICATE)
-            c0 = cv2.scaleAdd(box, -mean0, cv2.filter2D(half, -1, raw0, borderType=cv2.BORDER_REPLICATE))
+            box = cv2.boxFilter(half, -1, k0.shape[::-1], dst=buf("mf_box"), normalize=False,
+                                borderType=cv2.BORDER_REPLICATE)
+            raw = cv2.filter2D(half, -1, raw0, dst=buf("mf_raw"), borderType=cv2.BORDER_REPLICATE)
+            c0 = cv2.scaleAdd(box, -mean0, raw, dst=buf("mf_c0"))
         else:
-            c0 = cv2.filter2D(half, -1, k0, borderType=cv2.BORDER_REPLICATE)
-        cc = cv2.filter2D(half, -1, kc, borderType=cv2.BORDER_REPLICATE)
-        cs = cv2.filter2D(half, -1, ks, borderType=cv2.BORDER_REPLICATE)
-        score = cv2.magnitude(cc, cs)
+            c0 = cv2.filter2D(half, -1, k0, dst=buf("mf_c0"), borderType=cv2.BORDER_REPLICATE)
+        cc = cv2.filter2D(half, -1, kc, dst=buf("mf_cc"), borderType=cv2.BORDER_REPLICATE)
+        cs = cv2.filter2D(half, -1, ks, dst=buf("mf_cs"), borderType=cv2.BORDER_REPLICATE)
+        score = cv2.magnitude(cc, cs, magnitude=buf("mf_score"))
         np.add(c0, score, out=score)
         score *= np.float32(1.0 / ideal)
-        peak = cv2.dilate(score, np.ones((3, 3), np.uint8))
-        peak = cv2.compare(score, peak, cv2.CMP_GE)
-        peak &= cv2.compare(score, self.cfg.min_score, cv2.CMP_GE)
+        peak = cv2.dilate(score, np.ones((3, 3), np.uint8), dst=buf("mf_dilated"))
+        peak = cv2.compare(score, peak, cv2.CMP_GE, dst=buf("mf_peak", np.uint8))
+        peak &= cv2.compare(score, self.cfg.min_score, cv2.CMP_GE, dst=buf("mf_above", np.uint8))
         nz = cv2.findNonZero(peak)  # row by row, as np.nonzero, several times faster
         nz = np.zeros((0, 2), np.int32) if nz is None else nz.reshape(-1, 2)
         xs, ys = nz[:, 0], nz[:, 1]
@@ -652,7 +695,8 @@ class _RobotFinder:
         (K,) quality."""
         cfg, r = self.cfg, self.r
         h, w = self.dev.shape
-        self.half = cv2.resize(self.dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)  # (kept for the rods)
+        self.half = cv2.resize(self.dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA,  # (kept for the rods)
+                               dst=None if self.work is None else self.work.get("half", (h // 2, w // 2)))
         cand = self.candidates_mf(self.dev, self.half)
         if len(cand) == 0:
             return np.zeros((0, 3)), np.zeros(0)
@@ -985,7 +1029,9 @@ class _RobotFinder:
         fitted templates. Each pass fits what the residual shows near crowds, then refits the
         crowded robots on the frame minus their neighbours. -> the grown (c, cap, amp, quality)."""
         r = self.r
-        residual = self.dev.copy()
+        residual = self.dev.copy() if self.work is None else self.work.get("residual", self.dev.shape)
+        if self.work is not None:
+            np.copyto(residual, self.dev)
         fitter.subtract(residual, c_fit, cap_fit, amp)
         focus = np.ones(len(c_fit), bool)  # where the residual changed since the last search
         for _ in range(self.cfg.deblend_passes):
@@ -1588,22 +1634,26 @@ def _stamp(img: np.ndarray, centres: np.ndarray, radius: int, value: int) -> Non
     img[ys[ok], xs[ok]] = value
 
 
-def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration, half=None):
+def _dark_regions(dev, robots_px, r_px, cfg: TrackingConfig, cal: Calibration, half=None,
+                  work: _Buffers | None = None):
     """Rods and large dark blobs -> (rods (R, 3) x_px, y_px, phi_px; quality (R,);
     bubble boxes [(x0, y0, x1, y1) px]; messages; the messages about bubbles). ``half``: dev at
-    half resolution (cv2.INTER_AREA), if at hand."""
+    half resolution (cv2.INTER_AREA), if at hand; ``work``: buffers for the masks."""
     h, w = dev.shape
     if half is None:
         half = cv2.resize(dev, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-    mask = (half < -cfg.rod_threshold).astype(np.uint8)
+    buf = (lambda name, dtype: None) if work is None else (lambda name, dtype: work.get(name, half.shape, dtype))
+    mask = cv2.compare(half, -cfg.rod_threshold, cv2.CMP_LT, dst=buf("dark", np.uint8))  # (0 or 255)
     k = max(3, int(round(0.3 * cfg.rod_width_um / cal.um_per_px)) | 1)  # half-res px, < the rod's width
-    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)),
+                            dst=buf("dark_opened", np.uint8))
     robot_mask = None  # the robots' discs at full resolution, marked around each rod (below)
     stamped = np.zeros(len(robots_px), bool)
     # erase the robots' discs (caps are dark too)
     _stamp(mask, np.rint(robots_px[:, :2] / 2 - 0.25).astype(np.int64), int(math.ceil((r_px + 1.5) / 2)), 0)
     # Grana's block-based labelling: the same labels as the default, its statistics ~3x faster
-    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
+    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA,
+                                                                          labels=buf("dark_labels", np.int32))
     s = cal.um_per_px
     length_px, width_px = cfg.rod_length_um / s, cfg.rod_width_um / s
     robot_area_half = math.pi * r_px * r_px / 4
@@ -1814,6 +1864,7 @@ class Tracker:
         self._t_s: float | None = None
         self._since_search = 0  # frames fitted from the tracked positions since the last search
         self._memory = _SearchMemory()
+        self._buffers = _Buffers()  # a search's work arrays (the memory keeps one of them)
         self.last_searched: bool | None = None
         self.last_fallback: str | None = None
 
@@ -1844,7 +1895,7 @@ class Tracker:
             self.last_fallback = out
         self._since_search = 0
         self.last_searched = True
-        return _detect(frame, self.calibration, self.config, self._memory)
+        return _detect(frame, self.calibration, self.config, self._memory, self._buffers)
 
     def _check_time(self, t_s) -> None:
         if isinstance(t_s, bool) or not isinstance(t_s, (int, float, np.integer, np.floating)) or not math.isfinite(t_s):

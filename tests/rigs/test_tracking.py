@@ -325,6 +325,38 @@ def test_tracker_fitting_from_tracked_positions_matches_searching():
             assert abs(np.degrees(dphi)) < 0.5  # the issue's rod-angle bound
 
 
+def _states_equal(a, b) -> bool:
+    return (np.array_equal(a.present, b.present) and np.array_equal(a.robots_um, b.robots_um, equal_nan=True)
+            and np.array_equal(a.rods_um, b.rods_um, equal_nan=True) and np.array_equal(a.quality, b.quality))
+
+
+def test_trackers_and_detect_keep_their_work_arrays_apart():
+    """A search reuses its frame-sized work arrays, and a tracker's memory keeps one of them
+    (the illumination) for the frames it fits locally: two trackers and plain detect() calls
+    interleaved in one thread, on frames of other light and size, give what each alone gives."""
+    cam = MicroscopeCamera(CAL, SHAPE, seed=6)
+    frames = [cam.render(*_packed_group(k)) for k in range(4)]
+    alone = Tracker(CAL, n_max=64, max_step_um=3.0, search_every=4)
+    expected = [alone.update(f, 0.3 * k) for k, f in enumerate(frames)]
+    assert not alone.last_searched  # the last frames were fitted locally, on the first one's light
+    other_cam = MicroscopeCamera(CAL, SHAPE, CameraConfig(gradient=0.3), seed=9)  # other light
+    other_frames = [other_cam.render(*_packed_group(k)) for k in range(4)]
+    larger = MicroscopeCamera(CAL, (320, 288), seed=3).render(*_packed_group(0))
+    a = Tracker(CAL, n_max=64, max_step_um=3.0, search_every=4)
+    b = Tracker(CAL, n_max=64, max_step_um=3.0, search_every=1)  # a search every frame
+    for k, (f, g) in enumerate(zip(frames, other_frames)):
+        assert _states_equal(a.update(f, 0.3 * k), expected[k])
+        detect(g, CAL)
+        b.update(g, 0.3 * k)
+        detect(larger, CAL)
+    dark = (0.6 * frames[0]).astype(frames[0].dtype)
+    # and detect() itself gives the same on the same frame, whatever ran in between
+    first = detect(frames[0], CAL)
+    detect(dark, CAL)
+    again = detect(frames[0], CAL)
+    assert np.array_equal(first.robots_um, again.robots_um) and np.array_equal(first.rods_um, again.rods_um)
+
+
 def test_tracker_searches_at_once_when_a_newcomer_comes_into_view():
     """The sparse check of a locally fitted frame sees the newcomer's dark cap: that frame is
     searched, the newcomer gets a slot, the others keep theirs; quiet frames follow the schedule."""
