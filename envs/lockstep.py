@@ -268,247 +268,10 @@ def _lanes_to_worlds(pos, rod, capped, x, y, th, rx, ry, rp, capl):
         capped[k] = capl[k]
 
 
-# ------------------------------------------------------------------ once per substep: forces
-@njit(cache=True, error_model="numpy", inline="always")
-def _lanes_drive_noisy(states, nz, active, pr, cl, vs, ws, cth, sth, fx, fy, om, prm):
-    """Noise, self-propulsion and turning of every robot and lane (MODEL.md §2.3 steps 1, 5)."""
-    n, n_l = _lanes_of(active)
-    for k in range(n_l):
-        fill_normals(states[k], nz[k], 3 * n)
-    for k in range(n_l):
-        for i in range(n):
-            fx[i, k], fy[i, k], om[i, k] = drive_force(
-                active[i, k], pr[i, k], cl[i, k], vs[i, k], ws[i, k], cth[i, k], sth[i, k], True,
-                nz[k, 3 * i], nz[k, 3 * i + 1], nz[k, 3 * i + 2], prm)
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lanes_drive_noiseless(vz, omz, cth, sth, fx, fy, om):
-    """Noiseless drive: force zeta*v*(cos, sin) and turning rate, vz = zeta*v per robot/lane."""
-    n, n_l = _lanes_of(vz)
-    for i in range(n):
-        for k in range(n_l):
-            fx[i, k] = vz[i, k] * cth[i, k]
-        for k in range(n_l):
-            fy[i, k] = vz[i, k] * sth[i, k]
-        for k in range(n_l):
-            om[i, k] = omz[i, k]
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lanes_obstacles(x, y, prf, ox, oy, brute_o, obs_ptr, obs_idx, gl, fx, fy, capl, prm):
-    """Robot-obstacle forces in every lane (MODEL.md §2.3 step 2)."""
-    n, n_l = _lanes_of(x)
-    k_obst = ox.shape[0]
-    sigma2, eps12, fmax = prm.sigma2, prm.eps12, prm.fmax
-    for i in range(n):
-        lo_k, hi_k = (0, k_obst) if brute_o else (obs_ptr[i], obs_ptr[i + 1])
-        for m in range(lo_k, hi_k):
-            kk = m if brute_o else obs_idx[m]
-            hit = 0
-            ncap = 0
-            for k in range(n_l):
-                sx = ox[kk, k] - x[i, k]
-                sy = oy[kk, k] - y[i, k]
-                r2 = sx * sx + sy * sy
-                inside = (prf[i, k] != 0.0) & (r2 < sigma2)
-                g, cp = pair_g_masked(r2, inside, sigma2, eps12, fmax)
-                gl[k] = g
-                ncap += cp
-                hit += 1 if inside else 0
-            if ncap:
-                _count_capped(x, y, i, ox, oy, kk, prf[i], sigma2, eps12, fmax, capl)
-            if hit:
-                for k in range(n_l):
-                    fx[i, k] -= gl[k] * (ox[kk, k] - x[i, k])
-                for k in range(n_l):
-                    fy[i, k] -= gl[k] * (oy[kk, k] - y[i, k])
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lanes_rod_bodies(rx, ry, ce, se, ox, oy, frx, fry, trq, capl, prm):
-    """Rod-obstacle (step 6) and rod-rod forces, lane by lane as the scalar kernel."""
-    n_rod, n_l = _lanes_of(rx)
-    k_obst = ox.shape[0]
-    for k in range(n_l):
-        for r in range(n_rod):
-            for m in range(k_obst):
-                gx, gy, tq, cp = rod_obstacle(rx[r, k], ry[r, k], ce[r, k], se[r, k], ox[m, k],
-                                              oy[m, k], prm)
-                capl[k] += cp
-                frx[r, k] += gx
-                fry[r, k] += gy
-                trq[r, k] += tq
-        for ra in range(n_rod):
-            for rb in range(ra + 1, n_rod):
-                gx, gy, ta, tb, cp = rod_rod(rx[ra, k], ry[ra, k], ce[ra, k], se[ra, k],
-                                             rx[rb, k], ry[rb, k], ce[rb, k], se[rb, k], prm)
-                capl[k] += cp
-                frx[ra, k] -= gx
-                fry[ra, k] -= gy
-                trq[ra, k] -= ta
-                frx[rb, k] += gx
-                fry[rb, k] += gy
-                trq[rb, k] += tb
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lanes_friction(r, tlist, n_tl, ce, se, fx, fy, frx, fry, fperp, tmask, u_rod_prev, fu, fc,
-                    ft, fphi, f_a, f_tol, f_n, f_u, f_lo, f_hi, f_done, f_s, f_st, prm):
-    """Coulomb friction along rod r (step 8): kernels._solve_friction in every lane at once,
-    dense over the robots touching in any lane (cap 0 and no sticking where a robot does not
-    touch, which adds exact zeros); each lane runs its own iterations."""
-    _, n_l = _lanes_of(ce)
-    zeta, zpar, mu_f, inv_zeta = prm.zeta, prm.zeta_par, prm.mu_f, prm.inv_zeta
-    nt_u = n_tl[r]
-    for k in range(n_l):
-        f_a[k] = frx[r, k] * ce[r, k] + fry[r, k] * se[r, k]
-    for k in range(n_l):
-        f_tol[k] = abs(f_a[k])  # the scale |A| + sum of caps, in robot order
-    for k in range(n_l):
-        f_n[k] = 0.0
-    for m in range(nt_u):
-        i = tlist[r, m]
-        for k in range(n_l):
-            fu[m, k] = (fx[i, k] * ce[r, k] + fy[i, k] * se[r, k]) * inv_zeta
-        for k in range(n_l):
-            c = mu_f * fperp[i, r, k]
-            fc[m, k] = c
-            f_tol[k] += c
-        for k in range(n_l):
-            t = tmask[i, r, k]
-            ft[m, k] = t
-            f_n[k] += t
-        for k in range(n_l):
-            fphi[m, k] = 0.0
-    for k in range(n_l):
-        f_tol[k] = friction_tolerance(f_tol[k])
-    n_open = 0
-    for k in range(n_l):
-        f_u[k] = u_rod_prev[r, k]
-        f_lo[k] = -math.inf
-        f_hi[k] = math.inf
-        f_done[k] = 0.0 if f_n[k] > 0.0 else 1.0  # no touch: no friction
-        n_open += 1 if f_n[k] > 0.0 else 0
-    for _ in range(200):
-        if n_open == 0:
-            break
-        for k in range(n_l):
-            f_s[k] = 0.0
-        for k in range(n_l):
-            f_st[k] = 0.0
-        for m in range(nt_u):
-            for k in range(n_l):
-                z = zeta * (fu[m, k] - f_u[k])
-                cap = fc[m, k]
-                zc = friction_clip(z, cap)
-                zc = zc if f_done[k] == 0.0 else fphi[m, k]
-                fphi[m, k] = zc
-                f_s[k] += zc
-                stick = (ft[m, k] != 0.0) & (z <= cap) & (z >= -cap)
-                f_st[k] += 1.0 if stick else 0.0
-        n_open = 0
-        for k in range(n_l):
-            if f_done[k] != 0.0:
-                continue
-            u = f_u[k]
-            h = zpar * u - f_a[k] - f_s[k]
-            if friction_converged(h, f_tol[k], zpar, u):
-                f_done[k] = 1.0
-                continue
-            f_lo[k], f_hi[k], un = friction_newton(u, h, f_lo[k], f_hi[k], zpar + zeta * f_st[k])
-            if un == u:
-                f_done[k] = 1.0
-                continue
-            f_u[k] = un
-            n_open += 1
-    for k in range(n_l):
-        if f_n[k] > 0.0:
-            u_rod_prev[r, k] = f_u[k]
-    for k in range(n_l):
-        f_s[k] = 0.0
-    for m in range(nt_u):
-        i = tlist[r, m]
-        for k in range(n_l):
-            fx[i, k] -= fphi[m, k] * ce[r, k]
-        for k in range(n_l):
-            fy[i, k] -= fphi[m, k] * se[r, k]
-        for k in range(n_l):
-            f_s[k] += fphi[m, k]
-    for k in range(n_l):
-        frx[r, k] += f_s[k] * ce[r, k]
-    for k in range(n_l):
-        fry[r, k] += f_s[k] * se[r, k]
-
-
-# ------------------------------------------------------------------ once per substep: motion
-@njit(cache=True, error_model="numpy", inline="always")
-def _lanes_move_robots(x, y, th, xb, yb, fx, fy, om, cth, sth, dthz, cdz, sdz, gl, noisy, prm):
-    """Move every robot and lane (step 9); returns how many moved beyond half the skin since the
-    last list build."""
-    n, n_l = _lanes_of(x)
-    dt, dt_zeta, half_skin2 = prm.dt, prm.dt_zeta, prm.half_skin2
-    n_far = 0
-    for i in range(n):
-        for k in range(n_l):
-            x[i, k] += fx[i, k] * dt_zeta
-        for k in range(n_l):
-            y[i, k] += fy[i, k] * dt_zeta
-        for k in range(n_l):
-            ddx = x[i, k] - xb[i, k]
-            ddy = y[i, k] - yb[i, k]
-            n_far += 1 if ddx * ddx + ddy * ddy > half_skin2 else 0
-        if noisy:  # the increment varies per substep (noiseless: constant, precomputed)
-            for k in range(n_l):
-                dthz[i, k] = om[i, k] * dt
-            _turn_factors(dthz, cdz, sdz, i, n_l)
-        # heading: unchanged where dth = 0, as the scalar kernel
-        for k in range(n_l):
-            gl[k] = cth[i, k]
-        for k in range(n_l):
-            c = gl[k]
-            s = sth[i, k]
-            cd = cdz[i, k]
-            sd = sdz[i, k]
-            cth[i, k] = (c * cd - s * sd) if dthz[i, k] != 0.0 else c
-        for k in range(n_l):
-            c = gl[k]
-            s = sth[i, k]
-            cd = cdz[i, k]
-            sd = sdz[i, k]
-            sth[i, k] = (s * cd + c * sd) if dthz[i, k] != 0.0 else s
-        for k in range(n_l):
-            dz = dthz[i, k]
-            t0 = th[i, k]
-            th[i, k] = (t0 + dz) if dz != 0.0 else t0
-    return n_far
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lanes_move_rods(rx, ry, rp, ce, se, frx, fry, trq, rdth, rcd, rsd, gl, prm):
-    """Move every rod and lane (step 10): anisotropic drag, axis turned as the scalar kernel."""
-    n_rod, n_l = _lanes_of(rx)
-    for r in range(n_rod):
-        for k in range(n_l):
-            dx, dy = rod_displacement(frx[r, k], fry[r, k], ce[r, k], se[r, k], prm)
-            rx[r, k] += dx
-            ry[r, k] += dy
-            rdth[r, k] = rod_turn(trq[r, k], prm)
-        for k in range(n_l):
-            rp[r, k] = (rp[r, k] + rdth[r, k]) if rdth[r, k] != 0.0 else rp[r, k]
-        _turn_factors(rdth, rcd, rsd, r, n_l)
-        for k in range(n_l):
-            gl[k] = ce[r, k]
-        for k in range(n_l):
-            c = gl[k]
-            s = se[r, k]
-            ce[r, k] = (c * rcd[r, k] - s * rsd[r, k]) if rdth[r, k] != 0.0 else c
-        for k in range(n_l):
-            c = gl[k]
-            s = se[r, k]
-            se[r, k] = (s * rcd[r, k] + c * rsd[r, k]) if rdth[r, k] != 0.0 else s
-
-
+# ------------------------------------------------------------------ every few substeps
+# (The phases of a substep are written out in _simulate_lanes' loop, not helpers: an inlined
+# helper increfs and decrefs every array it is given on every call, an atomic operation, and one
+# compiled on its own loses the caller's context; either ran slower. See docs/engine.md.)
 @njit(cache=True, error_model="numpy", inline="always")
 def _lanes_stop_rule(active, cl, x, y, th, x0, y0, th0, prm):
     """The rig's stop rule in every lane: driven robots that reached it become stationary."""
@@ -616,11 +379,13 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
     brute_o = False
     use_stop = prm.use_stop
     check_every = prm.check_every
-    # The robot-robot and robot-rod loops stay in this body, written out: moved into a helper
-    # (inlined or not) the lock-step kernel ran slower (no speed claim here: see the notes).
+    # The record's fields, read once: bound again inside the substep loop they cost the kernel
+    # about 12 M instructions a three-step credit batch (docs/engine.md).
     sigma, sigma2, eps12, fmax = prm.sigma, prm.sigma2, prm.eps12, prm.fmax
     d, inv_d, c_beads, lim, n_beads = prm.d, prm.inv_d, prm.c_beads, prm.lim, prm.n_beads
     rcap2, keep_t = prm.rcap2, prm.keep_t
+    zeta, zpar, mu_f, inv_zeta = prm.zeta, prm.zeta_par, prm.mu_f, prm.inv_zeta
+    dt, dt_zeta, half_skin2 = prm.dt, prm.dt_zeta, prm.half_skin2
     h2_bits_max = np.iinfo(np.int64).max
 
     for r in range(n_rod):  # rod axes, turned with the rods below (as the scalar kernel)
@@ -642,12 +407,50 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
                 trq[r, k] = 0.0
         # 1. noise, self-propulsion and turning
         if noisy:
-            _lanes_drive_noisy(states, nz, active, pr, cl, vs, ws, cth, sth, fx, fy, om, prm)
+            # Noise, self-propulsion and turning of every robot and lane (MODEL.md §2.3 steps
+            # 1, 5).
+            for k in range(n_l):
+                fill_normals(states[k], nz[k], 3 * n)
+            for k in range(n_l):
+                for i in range(n):
+                    fx[i, k], fy[i, k], om[i, k] = drive_force(
+                        active[i, k], pr[i, k], cl[i, k], vs[i, k], ws[i, k], cth[i, k],
+                        sth[i, k], True, nz[k, 3 * i], nz[k, 3 * i + 1], nz[k, 3 * i + 2], prm)
         else:
-            _lanes_drive_noiseless(vz, omz, cth, sth, fx, fy, om)
+            # Noiseless drive: force zeta*v*(cos, sin) and turning rate, vz = zeta*v per
+            # robot/lane.
+            for i in range(n):
+                for k in range(n_l):
+                    fx[i, k] = vz[i, k] * cth[i, k]
+                for k in range(n_l):
+                    fy[i, k] = vz[i, k] * sth[i, k]
+                for k in range(n_l):
+                    om[i, k] = omz[i, k]
         # 2. robot-obstacle
         if k_obst > 0:
-            _lanes_obstacles(x, y, prf, ox, oy, brute_o, obs_ptr, obs_idx, gl, fx, fy, capl, prm)
+            # Robot-obstacle forces in every lane (MODEL.md §2.3 step 2).
+            for i in range(n):
+                lo_k, hi_k = (0, k_obst) if brute_o else (obs_ptr[i], obs_ptr[i + 1])
+                for m in range(lo_k, hi_k):
+                    kk = m if brute_o else obs_idx[m]
+                    hit = 0
+                    ncap = 0
+                    for k in range(n_l):
+                        sx = ox[kk, k] - x[i, k]
+                        sy = oy[kk, k] - y[i, k]
+                        r2 = sx * sx + sy * sy
+                        inside = (prf[i, k] != 0.0) & (r2 < sigma2)
+                        g, cp = pair_g_masked(r2, inside, sigma2, eps12, fmax)
+                        gl[k] = g
+                        ncap += cp
+                        hit += 1 if inside else 0
+                    if ncap:
+                        _count_capped(x, y, i, ox, oy, kk, prf[i], sigma2, eps12, fmax, capl)
+                    if hit:
+                        for k in range(n_l):
+                            fx[i, k] -= gl[k] * (ox[kk, k] - x[i, k])
+                        for k in range(n_l):
+                            fy[i, k] -= gl[k] * (oy[kk, k] - y[i, k])
         # 3. robot-robot, Newton's third law, ascending partner order
         for i in range(n):
             lo_j, hi_j = (i + 1, n) if brute_r else (nbr_ptr[i], nbr_ptr[i + 1])
@@ -770,20 +573,177 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
                     n_tl[r] += 1
         # 6. rod-obstacle and 6b. rod-rod
         if k_obst > 0 or n_rod > 1:
-            _lanes_rod_bodies(rx, ry, ce, se, ox, oy, frx, fry, trq, capl, prm)
+            # Rod-obstacle (step 6) and rod-rod forces, lane by lane as the scalar kernel.
+            for k in range(n_l):
+                for r in range(n_rod):
+                    for m in range(k_obst):
+                        gx, gy, tq, cp = rod_obstacle(rx[r, k], ry[r, k], ce[r, k], se[r, k],
+                                                      ox[m, k], oy[m, k], prm)
+                        capl[k] += cp
+                        frx[r, k] += gx
+                        fry[r, k] += gy
+                        trq[r, k] += tq
+                for ra in range(n_rod):
+                    for rb in range(ra + 1, n_rod):
+                        gx, gy, ta, tb, cp = rod_rod(
+                            rx[ra, k], ry[ra, k], ce[ra, k], se[ra, k],
+                            rx[rb, k], ry[rb, k], ce[rb, k], se[rb, k], prm)
+                        capl[k] += cp
+                        frx[ra, k] -= gx
+                        fry[ra, k] -= gy
+                        trq[ra, k] -= ta
+                        frx[rb, k] += gx
+                        fry[rb, k] += gy
+                        trq[rb, k] += tb
         # 8. Coulomb friction along each rod
         if prm.mu_f > 0.0:
             for r in range(n_rod):
                 if n_tl[r] == 0:
                     continue
-                _lanes_friction(r, tlist, n_tl, ce, se, fx, fy, frx, fry, fperp, tmask,
-                                u_rod_prev, fu, fc, ft, fphi, f_a, f_tol, f_n, f_u, f_lo, f_hi,
-                                f_done, f_s, f_st, prm)
+                # Coulomb friction along rod r (step 8): kernels._solve_friction in every lane
+                # at once, dense over the robots touching in any lane (cap 0 and no sticking
+                # where a robot does not touch, which adds exact zeros); each lane runs its
+                # own iterations.
+                nt_u = n_tl[r]
+                for k in range(n_l):
+                    f_a[k] = frx[r, k] * ce[r, k] + fry[r, k] * se[r, k]
+                for k in range(n_l):
+                    f_tol[k] = abs(f_a[k])  # the scale |A| + sum of caps, in robot order
+                for k in range(n_l):
+                    f_n[k] = 0.0
+                for m in range(nt_u):
+                    i = tlist[r, m]
+                    for k in range(n_l):
+                        fu[m, k] = (fx[i, k] * ce[r, k] + fy[i, k] * se[r, k]) * inv_zeta
+                    for k in range(n_l):
+                        c = mu_f * fperp[i, r, k]
+                        fc[m, k] = c
+                        f_tol[k] += c
+                    for k in range(n_l):
+                        t = tmask[i, r, k]
+                        ft[m, k] = t
+                        f_n[k] += t
+                    for k in range(n_l):
+                        fphi[m, k] = 0.0
+                for k in range(n_l):
+                    f_tol[k] = friction_tolerance(f_tol[k])
+                n_open = 0
+                for k in range(n_l):
+                    f_u[k] = u_rod_prev[r, k]
+                    f_lo[k] = -math.inf
+                    f_hi[k] = math.inf
+                    f_done[k] = 0.0 if f_n[k] > 0.0 else 1.0  # no touch: no friction
+                    n_open += 1 if f_n[k] > 0.0 else 0
+                for _ in range(200):
+                    if n_open == 0:
+                        break
+                    for k in range(n_l):
+                        f_s[k] = 0.0
+                    for k in range(n_l):
+                        f_st[k] = 0.0
+                    for m in range(nt_u):
+                        for k in range(n_l):
+                            z = zeta * (fu[m, k] - f_u[k])
+                            cap = fc[m, k]
+                            zc = friction_clip(z, cap)
+                            zc = zc if f_done[k] == 0.0 else fphi[m, k]
+                            fphi[m, k] = zc
+                            f_s[k] += zc
+                            stick = (ft[m, k] != 0.0) & (z <= cap) & (z >= -cap)
+                            f_st[k] += 1.0 if stick else 0.0
+                    n_open = 0
+                    for k in range(n_l):
+                        if f_done[k] != 0.0:
+                            continue
+                        u = f_u[k]
+                        h = zpar * u - f_a[k] - f_s[k]
+                        if friction_converged(h, f_tol[k], zpar, u):
+                            f_done[k] = 1.0
+                            continue
+                        f_lo[k], f_hi[k], un = friction_newton(u, h, f_lo[k], f_hi[k],
+                                                               zpar + zeta * f_st[k])
+                        if un == u:
+                            f_done[k] = 1.0
+                            continue
+                        f_u[k] = un
+                        n_open += 1
+                for k in range(n_l):
+                    if f_n[k] > 0.0:
+                        u_rod_prev[r, k] = f_u[k]
+                for k in range(n_l):
+                    f_s[k] = 0.0
+                for m in range(nt_u):
+                    i = tlist[r, m]
+                    for k in range(n_l):
+                        fx[i, k] -= fphi[m, k] * ce[r, k]
+                    for k in range(n_l):
+                        fy[i, k] -= fphi[m, k] * se[r, k]
+                    for k in range(n_l):
+                        f_s[k] += fphi[m, k]
+                for k in range(n_l):
+                    frx[r, k] += f_s[k] * ce[r, k]
+                for k in range(n_l):
+                    fry[r, k] += f_s[k] * se[r, k]
         # 9. move robots, 10. move rods
-        n_far = _lanes_move_robots(x, y, th, xb, yb, fx, fy, om, cth, sth, dthz, cdz, sdz, gl,
-                                   noisy, prm)
+        # 9. move every robot and lane; count those that moved beyond half the skin since the
+        #    last list build
+        n_far = 0
+        for i in range(n):
+            for k in range(n_l):
+                x[i, k] += fx[i, k] * dt_zeta
+            for k in range(n_l):
+                y[i, k] += fy[i, k] * dt_zeta
+            for k in range(n_l):
+                ddx = x[i, k] - xb[i, k]
+                ddy = y[i, k] - yb[i, k]
+                n_far += 1 if ddx * ddx + ddy * ddy > half_skin2 else 0
+            if noisy:  # the increment varies per substep (noiseless: constant, precomputed)
+                for k in range(n_l):
+                    dthz[i, k] = om[i, k] * dt
+                for k in range(n_l):  # (forces.rotate's cos/sin of the increment)
+                    cdz[i, k], sdz[i, k] = turn_cs(dthz[i, k])
+            # heading: unchanged where dth = 0, as the scalar kernel
+            for k in range(n_l):
+                gl[k] = cth[i, k]
+            for k in range(n_l):
+                c = gl[k]
+                s = sth[i, k]
+                cd = cdz[i, k]
+                sd = sdz[i, k]
+                cth[i, k] = (c * cd - s * sd) if dthz[i, k] != 0.0 else c
+            for k in range(n_l):
+                c = gl[k]
+                s = sth[i, k]
+                cd = cdz[i, k]
+                sd = sdz[i, k]
+                sth[i, k] = (s * cd + c * sd) if dthz[i, k] != 0.0 else s
+            for k in range(n_l):
+                dz = dthz[i, k]
+                t0 = th[i, k]
+                th[i, k] = (t0 + dz) if dz != 0.0 else t0
         rebuild = n_far > 0
-        _lanes_move_rods(rx, ry, rp, ce, se, frx, fry, trq, rdth, rcd, rsd, gl, prm)
+        # Move every rod and lane (step 10): anisotropic drag, axis turned as the scalar
+        # kernel.
+        for r in range(n_rod):
+            for k in range(n_l):
+                dx, dy = rod_displacement(frx[r, k], fry[r, k], ce[r, k], se[r, k], prm)
+                rx[r, k] += dx
+                ry[r, k] += dy
+                rdth[r, k] = rod_turn(trq[r, k], prm)
+            for k in range(n_l):
+                rp[r, k] = (rp[r, k] + rdth[r, k]) if rdth[r, k] != 0.0 else rp[r, k]
+            for k in range(n_l):  # (forces.rotate's cos/sin of the increment)
+                rcd[r, k], rsd[r, k] = turn_cs(rdth[r, k])
+            for k in range(n_l):
+                gl[k] = ce[r, k]
+            for k in range(n_l):
+                c = gl[k]
+                s = se[r, k]
+                ce[r, k] = (c * rcd[r, k] - s * rsd[r, k]) if rdth[r, k] != 0.0 else c
+            for k in range(n_l):
+                c = gl[k]
+                s = se[r, k]
+                se[r, k] = (s * rcd[r, k] + c * rsd[r, k]) if rdth[r, k] != 0.0 else s
         # the rig's stop rule, at its tracking rate
         if use_stop and (sub + 1) % check_every == 0:
             _lanes_stop_rule(active, cl, x, y, th, x0, y0, th0, prm)
