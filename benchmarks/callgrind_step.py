@@ -26,16 +26,13 @@ for that target, not the real CPU's: use them to compare versions, not as timing
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
-
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from physics import packed_at_rod  # noqa: E402
+from physics import credit_layout  # noqa: E402
 
 from swarm_rl.envs.physics import PhysicsParams, step  # noqa: E402
 
@@ -48,15 +45,7 @@ def main() -> None:
     ap.add_argument("--b", type=int, default=2, help="envs, each 1 + n worlds")
     args = ap.parse_args()
     params = PhysicsParams.reference()
-    rng = np.random.default_rng(0)
-    n, b = args.n, args.b
-    w = b * (n + 1)
-    robots = np.repeat(packed_at_rod(n)[None], w, axis=0)
-    rods = np.repeat(np.array([[[0.0, 0.0, math.pi / 2]]]), w, axis=0)
-    actions = np.repeat(rng.integers(0, 4, size=(b, 1, n)), n + 1, axis=1).reshape(w, n)
-    present = np.ones((w, n), bool)
-    rows = np.arange(w) % (n + 1)
-    present[rows > 0, rows[rows > 0] - 1] = False
+    robots, rods, actions, present = credit_layout(args.n, args.b)
     lock = args.layout == "lock"
     for _ in range(1 + args.reps):  # the first compiles the kernels or loads them from the cache
         step(robots, rods, actions, params, present=present, lockstep=lock)

@@ -24,7 +24,6 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import importlib  # noqa: E402
-import math  # noqa: E402
 import re  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -35,7 +34,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from physics import packed_at_rod  # noqa: E402
+from physics import credit_layout  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -64,6 +63,15 @@ def _export(rev: str, dest: Path, name: str) -> None:
             (pkg / fn).write_text(text)
 
 
+def _check_own(physics, name: str) -> None:
+    """Every engine module ``physics`` uses is the copy's own (none of the installed swarm_rl.envs:
+    two versions running the same kernels would time as equal)."""
+    for attr in ("kernels", "_lockstep", "forces"):
+        mod = getattr(physics, attr, None)
+        if mod is not None and not mod.__name__.startswith(name + "."):
+            raise SystemExit(f"engine_ab: {name}.physics uses {mod.__name__}, not its own copy")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("revs", nargs="+", help="git revisions; 'work' is the working tree, added last "
@@ -86,15 +94,10 @@ def main() -> None:
         name = f"_engine_ab_{sha}"
         _export(rev, tmp, name)
         engines[rev] = importlib.import_module(f"{name}.physics")
+        _check_own(engines[rev], name)
     n, b = args.n, args.b
-    w = b * (n + 1)
-    rng = np.random.default_rng(0)
-    robots0 = np.repeat(packed_at_rod(n)[None], w, axis=0)
-    rods0 = np.repeat(np.array([[[0.0, 0.0, math.pi / 2]]]), w, axis=0)
-    actions = np.repeat(rng.integers(0, 4, size=(b, 1, n)), n + 1, axis=1).reshape(w, n)
-    present = np.ones((w, n), bool)
-    rows = np.arange(w) % (n + 1)
-    present[rows > 0, rows[rows > 0] - 1] = False
+    robots0, rods0, actions, present = credit_layout(n, b)
+    w = len(robots0)
 
     def run(rev: str, lock: bool) -> tuple[float, np.ndarray]:
         eng = engines[rev]

@@ -54,19 +54,27 @@ def bench(n: int, w: int, layout: str, steps: int, params: PhysicsParams) -> flo
     return (time.perf_counter() - t0) / (steps * w)
 
 
-def bench_counterfactual(n: int, b: int, steps: int, params: PhysicsParams) -> dict[bool, float]:
-    """CPU seconds per world of the credit layout: B envs x (1 virtual + N one-robot-removed)
-    noiseless worlds from the packed start, one-world-at-a-time vs lock-step (best of ``steps``;
-    CPU time, summed over threads, is steadier than wall time on a shared machine)."""
+def credit_layout(n: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The credit layout: B envs x (1 virtual + N one-robot-removed) worlds from the packed start
+    with one rod, each env's worlds under the same random actions -> robots (W, N, 3), rods
+    (W, 1, 3), actions (W, N), present (W, N); W = B (N + 1)."""
     rng = np.random.default_rng(0)
-    one = packed_at_rod(n)
     w = b * (n + 1)
-    robots = np.repeat(one[None], w, axis=0)
+    robots = np.repeat(packed_at_rod(n)[None], w, axis=0)
     rods = np.repeat(np.array([[[0.0, 0.0, math.pi / 2]]]), w, axis=0)
     actions = np.repeat(rng.integers(0, 4, size=(b, 1, n)), n + 1, axis=1).reshape(w, n)
     present = np.ones((w, n), bool)
     rows = np.arange(w) % (n + 1)
     present[rows > 0, rows[rows > 0] - 1] = False
+    return robots, rods, actions, present
+
+
+def bench_counterfactual(n: int, b: int, steps: int, params: PhysicsParams) -> dict[bool, float]:
+    """CPU seconds per world of the credit layout (:func:`credit_layout`, noiseless),
+    one-world-at-a-time vs lock-step (best of ``steps``; CPU time, summed over threads, is
+    steadier than wall time on a shared machine)."""
+    robots, rods, actions, present = credit_layout(n, b)
+    w = len(robots)
     out = {}
     for lockstep in (False, True):
         step(robots, rods, actions, params, present=present, lockstep=lockstep)  # warm up

@@ -41,6 +41,7 @@ from swarm_rl.envs.forces import (
     rod_turn,
     stop_reached,
     turn_cs,
+    turned,
 )
 from swarm_rl.envs.kernels import simulate_world
 from swarm_rl.envs.noise import fill_normals, seed_state
@@ -705,18 +706,12 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
             # heading: unchanged where dth = 0, as the scalar kernel
             for k in range(n_l):
                 gl[k] = cth[i, k]
+            for k in range(n_l):  # (one array a loop: each vectorises)
+                c, _ = turned(gl[k], sth[i, k], cdz[i, k], sdz[i, k])
+                cth[i, k] = c if dthz[i, k] != 0.0 else gl[k]
             for k in range(n_l):
-                c = gl[k]
-                s = sth[i, k]
-                cd = cdz[i, k]
-                sd = sdz[i, k]
-                cth[i, k] = (c * cd - s * sd) if dthz[i, k] != 0.0 else c
-            for k in range(n_l):
-                c = gl[k]
-                s = sth[i, k]
-                cd = cdz[i, k]
-                sd = sdz[i, k]
-                sth[i, k] = (s * cd + c * sd) if dthz[i, k] != 0.0 else s
+                _, s = turned(gl[k], sth[i, k], cdz[i, k], sdz[i, k])
+                sth[i, k] = s if dthz[i, k] != 0.0 else sth[i, k]
             for k in range(n_l):
                 dz = dthz[i, k]
                 t0 = th[i, k]
@@ -737,13 +732,11 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
             for k in range(n_l):
                 gl[k] = ce[r, k]
             for k in range(n_l):
-                c = gl[k]
-                s = se[r, k]
-                ce[r, k] = (c * rcd[r, k] - s * rsd[r, k]) if rdth[r, k] != 0.0 else c
+                c, _ = turned(gl[k], se[r, k], rcd[r, k], rsd[r, k])
+                ce[r, k] = c if rdth[r, k] != 0.0 else gl[k]
             for k in range(n_l):
-                c = gl[k]
-                s = se[r, k]
-                se[r, k] = (s * rcd[r, k] + c * rsd[r, k]) if rdth[r, k] != 0.0 else s
+                _, s = turned(gl[k], se[r, k], rcd[r, k], rsd[r, k])
+                se[r, k] = s if rdth[r, k] != 0.0 else se[r, k]
         # the rig's stop rule, at its tracking rate
         if use_stop and (sub + 1) % check_every == 0:
             _lanes_stop_rule(active, cl, x, y, th, x0, y0, th0, prm)
