@@ -18,20 +18,17 @@ equal bit for bit first. Separate processes (as ``benchmarks/physics.py`` run tw
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
-os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-
-import argparse  # noqa: E402
-import importlib  # noqa: E402
-import re  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from physics import credit_layout  # noqa: E402
@@ -80,7 +77,11 @@ def main() -> None:
     ap.add_argument("--layout", nargs="+", default=["lock"], choices=["lock", "serial"])
     ap.add_argument("--n", type=int, default=30, help="robots (packed at the rod)")
     ap.add_argument("--b", type=int, default=16, help="envs, each 1 + n worlds")
+    ap.add_argument("--threads", type=int, default=1, help="numba threads")
     args = ap.parse_args()
+    import numba
+
+    numba.set_num_threads(args.threads)
     revs = args.revs if "work" in args.revs else args.revs + ["work"]
     tmp = Path(tempfile.gettempdir()) / "swarm_rl_engine_ab"
     sys.path.insert(0, str(tmp))
@@ -107,7 +108,7 @@ def main() -> None:
         return time.process_time() - t0, robots
 
     print(f"N={n} packed, {b} envs x {n + 1} worlds, reference preset, {args.rounds} rounds, "
-          f"numba threads {os.environ['NUMBA_NUM_THREADS']}; CPU ms per world")
+          f"numba threads {numba.get_num_threads()}; CPU ms per world")
     for layout in args.layout:
         lock = layout == "lock"
         first = {rev: run(rev, lock)[1] for rev in revs}  # compiles or loads the kernels

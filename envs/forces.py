@@ -15,7 +15,7 @@ from numba import njit
 
 __all__ = [
     "PARAMS_FIELDS", "PARAMS_DTYPE", "STATIONARY", "FORWARD", "TURNING", "NBR_CAP", "OBS_CAP",
-    "BRUTE_N", "pair_g", "pair_g_masked", "turn_cs", "turned", "rotate", "bead_offset", "bead_range",
+    "BRUTE_N", "pair_g", "pair_g_masked", "turn_cs", "turned", "bead_offset", "bead_range",
     "rod_frame", "rod_contact", "rod_obstacle", "rod_rod", "drive_force", "stop_reached",
     "rod_displacement", "rod_turn", "friction_clip", "friction_tolerance", "friction_converged", "friction_newton",
     "cell_coords", "cell_key",
@@ -125,15 +125,9 @@ def turn_cs(dth):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def turned(c, s, cd, sd):
-    """The unit vector (c, s) turned by the increment whose cosine and sine are (cd, sd)."""
+    """The unit vector (c, s) turned by the increment whose cosine and sine are (cd, sd) (a
+    cached heading or rod axis, turned without trig calls per substep)."""
     return c * cd - s * sd, s * cd + c * sd
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def rotate(cth, sth, i, dth):
-    """Turn the cached unit vector (cth[i], sth[i]) by dth (no trig calls per substep)."""
-    cd, sd = turn_cs(dth)
-    cth[i], sth[i] = turned(cth[i], sth[i], cd, sd)
 
 
 # ---------------------------------------------------------------------------- rod geometry

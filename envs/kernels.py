@@ -36,8 +36,9 @@ from swarm_rl.envs.forces import (
     rod_obstacle,
     rod_rod,
     rod_turn,
-    rotate,
     stop_reached,
+    turn_cs,
+    turned,
 )
 from swarm_rl.envs.noise import fill_normals, seed_state
 
@@ -142,7 +143,10 @@ def _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx):
     return over_r, over_o
 
 
-@njit(cache=True, error_model="numpy")
+# Compiled without numba's reference counting (it allocates nothing): called per rod and
+# substep, it would otherwise incref and decref its three arrays on every call, atomic
+# operations that cost the one-world kernel about 1% (docs/engine.md).
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0, phi):
     """Exact fixed point of the authors' friction iteration (MODEL.md §2.3 step 8).
 
@@ -409,7 +413,8 @@ def simulate_world(pos, rod, speed, turn, cls, pres, obst, key, noisy, prm, n_su
             dth = om[i] * dt
             if dth != 0.0:
                 th[i] += dth
-                rotate(cth, sth, i, dth)
+                cd, sd = turn_cs(dth)  # (scalars only: a helper given the arrays would incref
+                cth[i], sth[i] = turned(cth[i], sth[i], cd, sd)  # and decref them every call)
             ddx = x[i] - xb[i]
             ddy = y[i] - yb[i]
             if ddx * ddx + ddy * ddy > half_skin2:
@@ -423,7 +428,8 @@ def simulate_world(pos, rod, speed, turn, cls, pres, obst, key, noisy, prm, n_su
             dphi = rod_turn(trq[r], prm)
             if dphi != 0.0:
                 rod[r, 2] += dphi
-                rotate(ce, se, r, dphi)
+                cd, sd = turn_cs(dphi)
+                ce[r], se[r] = turned(ce[r], se[r], cd, sd)
         # the rig's stop rule, at its tracking rate
         if use_stop and (sub + 1) % check_every == 0:
             for i in range(n):

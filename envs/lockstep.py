@@ -195,7 +195,7 @@ def _drive(active, vs, ws, zeta, dt, vz, omz, dthz, cdz, sdz):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _turn_factors(dth, cd, sd, i, n_l):
-    """cos/sin of a heading increment exactly as :func:`forces.rotate` evaluates them."""
+    """cos/sin of a heading increment exactly as the one-world kernel evaluates them."""
     for k in range(n_l):
         cd[i, k], sd[i, k] = turn_cs(dth[i, k])
 
@@ -701,7 +701,7 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
             if noisy:  # the increment varies per substep (noiseless: constant, precomputed)
                 for k in range(n_l):
                     dthz[i, k] = om[i, k] * dt
-                for k in range(n_l):  # (forces.rotate's cos/sin of the increment)
+                for k in range(n_l):  # (forces.turn_cs: the kernels' cos/sin of the increment)
                     cdz[i, k], sdz[i, k] = turn_cs(dthz[i, k])
             # heading: unchanged where dth = 0, as the scalar kernel
             for k in range(n_l):
@@ -727,7 +727,7 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
                 rdth[r, k] = rod_turn(trq[r, k], prm)
             for k in range(n_l):
                 rp[r, k] = (rp[r, k] + rdth[r, k]) if rdth[r, k] != 0.0 else rp[r, k]
-            for k in range(n_l):  # (forces.rotate's cos/sin of the increment)
+            for k in range(n_l):  # (forces.turn_cs: the kernels' cos/sin of the increment)
                 rcd[r, k], rsd[r, k] = turn_cs(rdth[r, k])
             for k in range(n_l):
                 gl[k] = ce[r, k]

@@ -3,6 +3,7 @@ that imported the installed engine would time as equal to it)."""
 
 import importlib
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -14,9 +15,11 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.fixture()
 def engine_ab(monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    env = dict(os.environ)
     spec = importlib.util.spec_from_file_location("engine_ab_under_test", ROOT / "benchmarks" / "engine_ab.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    assert dict(os.environ) == env  # importing it sets nothing for the tests after it (numba threads)
     return mod
 
 
