@@ -12,8 +12,9 @@ second run loads the kernels from numba's cache. Each round times one
 ``benchmarks/physics.py --counterfactual``), in an order reversed every round, with one numba
 thread; it prints each version's median and minimum CPU time per world and the median and
 quartiles of the per-round ratios to the first version. The versions' results are checked to be
-equal bit for bit first. Separate processes (as ``benchmarks/physics.py`` run twice) scatter by
-±3% on the 2-core development VM; paired rounds in one process read to about ±0.5%.
+equal bit for bit first. Paired rounds in one process scatter much less than separate processes
+(as ``benchmarks/physics.py`` run twice), but which version is loaded first can still move the
+ratios by a few per cent between runs: run it more than once (docs/engine.md).
 """
 
 from __future__ import annotations

@@ -145,7 +145,7 @@ def _build_lists(x, y, pres, obst, rc2, nbr_ptr, nbr_idx, obs_ptr, obs_idx):
 
 # Compiled without numba's reference counting (it allocates nothing): called per rod and
 # substep, it would otherwise incref and decref its three arrays on every call, atomic
-# operations that cost the one-world kernel about 1% (docs/engine.md).
+# operations that slow the one-world kernel (docs/engine.md).
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _solve_friction(n_touch, u_rob, cap, a_force, zeta, zpar, u0, phi):
     """Exact fixed point of the authors' friction iteration (MODEL.md §2.3 step 8).

@@ -380,8 +380,8 @@ def _simulate_lanes(pos, rod, speed, turn, cls, pres, obst, keys, noisy, prm, n_
     brute_o = False
     use_stop = prm.use_stop
     check_every = prm.check_every
-    # The record's fields, read once: bound again inside the substep loop they cost the kernel
-    # about 12 M instructions a three-step credit batch (docs/engine.md).
+    # The record's fields, read once: bound again inside the substep loop (as the phases' helpers
+    # had them) they made the kernel slower (docs/engine.md).
     sigma, sigma2, eps12, fmax = prm.sigma, prm.sigma2, prm.eps12, prm.fmax
     d, inv_d, c_beads, lim, n_beads = prm.d, prm.inv_d, prm.c_beads, prm.lim, prm.n_beads
     rcap2, keep_t = prm.rcap2, prm.keep_t
